@@ -21,6 +21,7 @@ import ctypes
 import glob
 import os
 import sys
+import warnings
 from pathlib import Path
 
 _CONFIGURED: Path | None | bool = False
@@ -81,9 +82,10 @@ def configure_vulkan() -> Path | None:
         return None
     libdir = Path(libdir_file.read_text().strip())
     if "sapien" in sys.modules:
-        raise RuntimeError(
-            "topic_rl.envs.vulkan.configure_vulkan() ran after sapien was imported; "
-            "import topic_rl.envs before sapien/mani_skill"
+        warnings.warn(
+            "sapien was imported before topic_rl, so it may not find the project's Vulkan "
+            "device: import topic_rl before sapien or mani_skill",
+            stacklevel=2,
         )
     os.environ["VK_ICD_FILENAMES"] = str(icd)
     os.environ["VK_DRIVER_FILES"] = str(icd)

@@ -1,0 +1,211 @@
+"""Session-partitioned replay buffers for FSAIL, sampling action chunks.
+
+- :func:`add_action_chunks` gives every transition ``action_chunk`` (its next H actions,
+  ``[H, A]``) and ``action_is_pad`` (``[H]``, True past the episode end, where the episode's
+  last action is repeated), the convention of torchrl's ``BCLoss(pad_mask=...)``.
+- :class:`TaskReplayBuffer` is a TorchRL ``TensorDictReplayBuffer`` over one task's demos.
+- :class:`SessionPartition` holds the task buffers of one FSAIL session and samples batches
+  balanced over its tasks. Tasks may have different observation entries (each ManiSkill task
+  has its own state dict), so a batch is a lazy stack ``[num_tasks, per_task]``: dense where
+  the tasks agree, per-task (``batch.tensordicts[i]``) where they do not.
+- :class:`SessionReplayBuffers` is one partition per session. ``lock(s)`` drops partition
+  ``s``'s data and makes every later read of it raise :class:`PartitionLockedError`: the FSAIL
+  rule that an earlier session's data is gone.
+
+Example:
+    >>> from topic_rl.data.buffers import SessionReplayBuffers
+    >>> buffers = SessionReplayBuffers(horizon=8)
+    >>> buffers.add_session(0, {"PushCube": push_td, "PickCube": pick_td})  # doctest: +SKIP
+    >>> batch = buffers.sample(0, 256)  # doctest: +SKIP
+    >>> batch["action_chunk"].shape  # doctest: +SKIP
+    torch.Size([2, 128, 8, 7])
+    >>> buffers.lock(0)
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import LazyStackedTensorDict, TensorDictBase
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+
+from topic_rl.data.store import episode_bounds
+
+
+class PartitionLockedError(PermissionError):
+    """Read of a session partition whose data the FSAIL protocol has made unavailable."""
+
+
+def add_action_chunks(td: TensorDictBase, horizon: int, action_dim: int | None = None) -> TensorDictBase:
+    """Add ``action_chunk`` ``[N, H, A]`` and ``action_is_pad`` ``[N, H]`` to demo transitions.
+
+    ``action_dim`` zero-pads actions to the suite's shared action width.
+    """
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    action = td["action"]
+    if action_dim is not None and action.shape[-1] < action_dim:
+        action = F.pad(action, (0, action_dim - action.shape[-1]))
+        td["action"] = action
+    starts, lengths = episode_bounds(td)
+    n = td.batch_size[0]
+    ends = torch.repeat_interleave(starts + lengths - 1, lengths)  # last index of each episode
+    idx = torch.arange(n).unsqueeze(1) + torch.arange(horizon).unsqueeze(0)  # [N, H]
+    pad = idx > ends.unsqueeze(1)
+    idx = torch.minimum(idx, ends.unsqueeze(1))
+    td["action_chunk"] = action[idx]
+    td["action_is_pad"] = pad
+    return td
+
+
+class TaskReplayBuffer(TensorDictReplayBuffer):
+    """One task's demo transitions (with action chunks) in a TorchRL replay buffer."""
+
+    def __init__(self, demos: TensorDictBase, *, horizon: int, instruction: int = 0,
+                 action_dim: int | None = None, name: str = "", generator=None):
+        td = demos.to_tensordict() if hasattr(demos, "to_tensordict") else demos.clone()
+        td = add_action_chunks(td, horizon, action_dim)
+        td["instruction"] = torch.full(td.batch_size, instruction, dtype=torch.int64)
+        td.get("next").pop("instruction", None)
+        super().__init__(storage=TensorStorage(td), sampler=RandomSampler(), generator=generator)
+        self.name = name
+        self.num_episodes = int(td["episode"].max()) + 1 if len(td) else 0
+
+
+class SessionPartition:
+    """The demos of one FSAIL session: one :class:`TaskReplayBuffer` per task."""
+
+    def __init__(self, session: int, tasks: dict[str, TaskReplayBuffer]):
+        if not tasks:
+            raise ValueError(f"session {session}: a partition needs at least one task")
+        self.session = session
+        self._tasks: dict[str, TaskReplayBuffer] | None = dict(tasks)
+        self.task_names = tuple(tasks)
+
+    @property
+    def locked(self) -> bool:
+        return self._tasks is None
+
+    def _check(self) -> dict[str, TaskReplayBuffer]:
+        if self._tasks is None:
+            raise PartitionLockedError(
+                f"session {self.session}'s demos are no longer accessible (FSAIL: data of an "
+                "earlier session is gone; only a declared replay memory may keep some)"
+            )
+        return self._tasks
+
+    def task_buffer(self, name: str) -> TaskReplayBuffer:
+        return self._check()[name]
+
+    def __len__(self) -> int:
+        return sum(len(b) for b in self._check().values())
+
+    def num_episodes(self) -> dict[str, int]:
+        return {k: b.num_episodes for k, b in self._check().items()}
+
+    def sample(self, batch_size: int) -> LazyStackedTensorDict:
+        """A task-balanced batch ``[num_tasks, batch_size // num_tasks]``."""
+        tasks = self._check()
+        per_task = max(1, batch_size // len(tasks))
+        parts = [b.sample(per_task) for b in tasks.values()]
+        for part in parts:
+            part.pop("index", None)
+        return LazyStackedTensorDict.lazy_stack(parts, dim=0)
+
+    def lock(self) -> None:
+        self._tasks = None
+
+
+class SessionReplayBuffers:
+    """One replay partition per FSAIL session, with the access rule enforced.
+
+    Args:
+        horizon: action-chunk length H.
+        action_dim: the suite's shared action width (actions are zero-padded to it).
+        seed: seeds the buffers' sampling generator (reproducible batches).
+    """
+
+    def __init__(self, horizon: int = 8, action_dim: int | None = None, seed: int | None = None):
+        self.horizon = horizon
+        self.action_dim = action_dim
+        self._generator = torch.Generator()
+        if seed is not None:
+            self._generator.manual_seed(seed)
+        self._partitions: dict[int, SessionPartition] = {}
+
+    def add_session(self, session: int, demos: dict[str, TensorDictBase],
+                    instructions: dict[str, int] | None = None) -> SessionPartition:
+        """Make session ``session``'s partition from ``{task name: demo TensorDict}``."""
+        if session in self._partitions:
+            raise ValueError(f"session {session} already has a partition")
+        instructions = instructions or {}
+        tasks = {
+            name: TaskReplayBuffer(td, horizon=self.horizon, instruction=instructions.get(name, 0),
+                                   action_dim=self.action_dim, name=name, generator=self._generator)
+            for name, td in demos.items()
+        }
+        part = SessionPartition(session, tasks)
+        self._partitions[session] = part
+        return part
+
+    def partition(self, session: int) -> SessionPartition:
+        if session not in self._partitions:
+            raise KeyError(f"no partition for session {session}; sessions: {sorted(self._partitions)}")
+        return self._partitions[session]
+
+    def sample(self, session: int, batch_size: int) -> LazyStackedTensorDict:
+        return self.partition(session).sample(batch_size)
+
+    def lock(self, session: int) -> None:
+        """Make session ``session``'s data unreadable from now on."""
+        self.partition(session).lock()
+
+    def locked(self, session: int) -> bool:
+        return self.partition(session).locked
+
+    @property
+    def sessions(self) -> list[int]:
+        return sorted(self._partitions)
+
+
+def select_episodes(td: TensorDictBase, episodes: list[int]) -> TensorDictBase:
+    """The transitions of the given episodes, renumbered 0..len(episodes)-1 in that order."""
+    parts = []
+    for new, ep in enumerate(episodes):
+        part = td[td["episode"] == ep]
+        if not len(part):
+            raise IndexError(f"episode {ep} not in these demos ({int(td['episode'].max()) + 1} episodes)")
+        part = part.clone()
+        part["episode"] = torch.full_like(part["episode"], new)
+        parts.append(part)
+    return torch.cat(parts)
+
+
+def draw_shots(pool_size: int, shots: int, seed: int, session: int) -> list[int]:
+    """Which episodes of an incremental task's fixed pool a ``shots``-shot session uses."""
+    if not 0 < shots <= pool_size:
+        raise ValueError(f"shots={shots} must be in [1, pool size {pool_size}]")
+    gen = torch.Generator().manual_seed(int(seed) * 1000 + int(session))
+    return sorted(torch.randperm(pool_size, generator=gen)[:shots].tolist())
+
+
+def build_session_buffers(suite, shots: int, *, horizon: int = 8, seed: int = 0,
+                          root=None) -> SessionReplayBuffers:
+    """Session 0 = every base task's demos; session t = incremental task t with ``shots`` demos.
+
+    Demos come from the cache (``tools/make_demos.py``); missing ones raise
+    :class:`~topic_rl.data.store.DemoCacheError` with the command that makes them.
+    """
+    from topic_rl.data.generate import demo_entry
+    from topic_rl.data.store import load_demos
+
+    hint = f"run `python tools/make_demos.py --suite {suite.path}` first"
+    buffers = SessionReplayBuffers(horizon=horizon, action_dim=suite.action_dim, seed=seed)
+    base = {t.name: load_demos(demo_entry(t, root), regenerate_hint=hint) for t in suite.base_tasks}
+    buffers.add_session(0, base, {t.name: t.instruction_id for t in suite.base_tasks})
+    for s, task in enumerate(suite.incremental_tasks, start=1):
+        pool = load_demos(demo_entry(task, root), regenerate_hint=hint)
+        chosen = draw_shots(task.num_demos, shots, seed, s)
+        buffers.add_session(s, {task.name: select_episodes(pool, chosen)},
+                            {task.name: task.instruction_id})
+    return buffers

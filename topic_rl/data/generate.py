@@ -1,0 +1,317 @@
+"""Expert demonstrations for a suite: ManiSkill motion planners -> replay -> TensorDicts.
+
+For every task of a suite, in parallel over tasks (one process per core):
+
+1. run the task's motion-planning solution (ManiSkill's, or ours from
+   :mod:`topic_rl.envs.solutions`) on the task's demo seeds in order, recording only successful
+   plans (``pd_joint_pos`` actions and env states, as ManiSkill's planner tool does);
+2. convert them with ManiSkill's ``replay_trajectory`` to the suite's observation mode and
+   controller, keeping only the replays that still succeed;
+3. store the first ``num_demos`` converted demos as one memory-mapped TensorDict per task in
+   the cache (:mod:`topic_rl.data.store`), keyed by :meth:`TaskSpec.demo_key`.
+
+Work proceeds in chunks of consecutive seeds; each finished chunk is stored atomically, so a
+killed run resumes at the first unfinished chunk and produces the same demos.
+
+Example:
+    $ python tools/make_demos.py --suite envs/mini.yaml
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from topic_rl.data.store import (
+    DemoCacheError,
+    cache_root,
+    load_demos,
+    read_manifest,
+    save_demos,
+)
+
+CHUNK_SEEDS = 20
+
+
+class DemoGenerationError(RuntimeError):
+    """The planner could not produce the demos a task asks for."""
+
+
+@dataclass
+class TaskReport:
+    """What generation did for one task."""
+
+    task: str
+    key: str
+    seeds_tried: int = 0
+    planner_successes: int = 0
+    converted: int = 0
+    kept: int = 0
+    transitions: int = 0
+    seconds: float = 0.0
+    cached: bool = False
+
+    @property
+    def planner_success_rate(self) -> float:
+        return self.planner_successes / max(self.seeds_tried, 1)
+
+    @property
+    def conversion_yield(self) -> float:
+        return self.converted / max(self.planner_successes, 1)
+
+
+def demo_entry(task, root: Path | None = None) -> Path:
+    """Cache folder of a task's demos."""
+    return (root or cache_root()) / "demos" / task.demo_key()
+
+
+def solutions() -> dict:
+    """Planner solutions by env id: ManiSkill's, updated with the project's own."""
+    from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
+
+    from topic_rl.envs.solutions import SOLUTIONS
+
+    return {**MP_SOLUTIONS, **SOLUTIONS}
+
+
+def _plan_chunk(task, seeds: range, out_dir: Path) -> tuple[Path | None, int]:
+    """Run the planner on ``seeds``; record successes to ``out_dir/plan.h5``."""
+    import gymnasium as gym
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    solve = solutions().get(task.env_id)
+    if solve is None:
+        raise DemoGenerationError(
+            f"{task.name}: no motion-planning solution for {task.env_id}; add one to "
+            "topic_rl/envs/solutions or remove the task from the suite"
+        )
+    env = gym.make(
+        task.env_id,
+        obs_mode="none",
+        control_mode="pd_joint_pos",
+        render_mode="rgb_array",
+        sim_backend="physx_cpu",
+        max_episode_steps=task.max_episode_steps,
+        **task.env_kwargs(),
+    )
+    env = RecordEpisode(env, output_dir=str(out_dir), trajectory_name="plan", save_video=False,
+                        source_type="motionplanning", source_desc="topic_rl demo generation",
+                        record_reward=False, save_on_reset=False)
+    successes = 0
+    for seed in seeds:
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                res = solve(env, seed=seed, debug=False, vis=False)
+        except Exception:  # noqa: BLE001 - a planning failure is a failed seed, as in ManiSkill
+            res = -1
+        ok = res != -1 and bool(res[-1]["success"].item())
+        env.flush_trajectory(save=ok)
+        successes += ok
+    env.close()
+    return (out_dir / "plan.h5" if successes else None), successes
+
+
+def _convert_chunk(task, plan_h5: Path) -> Path:
+    """ManiSkill's replay tool: pd_joint_pos plans -> the suite's obs mode and controller."""
+    from mani_skill.trajectory import replay_trajectory as rt
+
+    target = None if task.control_mode == "pd_joint_pos" else task.control_mode
+    args = rt.Args(traj_path=str(plan_h5), obs_mode=task.obs_mode, target_control_mode=target,
+                   save_traj=True, record_rewards=True, sim_backend="physx_cpu", num_envs=1)
+    with contextlib.redirect_stdout(io.StringIO()):
+        rt.main(args)
+    out = plan_h5.with_name(f"plan.{task.obs_mode}.{task.control_mode}.physx_cpu.h5")
+    if not out.is_file():
+        raise DemoGenerationError(f"{task.name}: replay_trajectory wrote no {out}")
+    return out
+
+
+def _chunk_td(task, converted_h5: Path) -> TensorDict | None:
+    from topic_rl.data.h5 import read_maniskill_trajectories
+
+    episodes = [(ep, td) for ep, td in read_maniskill_trajectories(converted_h5)
+                if ep.get("success", True)]
+    if not episodes:
+        return None
+    parts = []
+    for ep, td in episodes:
+        td["seed"] = torch.full(td.batch_size, int(ep["episode_seed"]), dtype=torch.int64)
+        parts.append(td)
+    return torch.cat(parts)
+
+
+def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: int = CHUNK_SEEDS) -> TaskReport:
+    """Make (or find in the cache) the demos of one task; resumable at chunk granularity."""
+    import topic_rl.envs  # noqa: F401  (Vulkan, task registration)
+    import topic_rl.envs.tasks  # noqa: F401
+
+    root = root or cache_root()
+    entry = demo_entry(task, root)
+    manifest = read_manifest(entry)
+    if manifest is not None:
+        return TaskReport(**{**manifest["report"], "cached": True})
+
+    t0 = time.time()
+    report = TaskReport(task=task.name, key=task.demo_key())
+    work = root / "work" / task.demo_key()
+    work.mkdir(parents=True, exist_ok=True)
+    seeds = task.demo_seeds
+    chunks: list[Path] = []
+    for c, start in enumerate(range(seeds.start, seeds.stop, chunk_seeds)):
+        if report.kept >= task.num_demos:
+            break
+        chunk_seeds_range = range(start, min(start + chunk_seeds, seeds.stop))
+        chunk = work / f"chunk_{c:04d}"
+        done = read_manifest(chunk)
+        if done is None:
+            scratch = work / f"scratch_{c:04d}"
+            shutil.rmtree(scratch, ignore_errors=True)
+            scratch.mkdir()
+            plan_h5, n_plan = _plan_chunk(task, chunk_seeds_range, scratch)
+            td = _chunk_td(task, _convert_chunk(task, plan_h5)) if plan_h5 else None
+            n_conv = 0 if td is None else int(td["seed"].unique().numel())
+            if td is None:  # an empty chunk still records that its seeds were tried
+                td = TensorDict({"episode": torch.zeros(0, dtype=torch.int64)}, batch_size=[0])
+            else:
+                td["episode"] = torch.unique_consecutive(td["seed"], return_inverse=True)[1]
+            save_demos(td, chunk, {"seeds": [chunk_seeds_range.start, chunk_seeds_range.stop],
+                                   "planner_successes": n_plan, "converted": n_conv})
+            shutil.rmtree(scratch, ignore_errors=True)
+            done = read_manifest(chunk)
+        report.seeds_tried += done["seeds"][1] - done["seeds"][0]
+        report.planner_successes += done["planner_successes"]
+        report.converted += done["converted"]
+        if done["converted"]:
+            chunks.append(chunk)
+        before = report.kept
+        report.kept = min(report.converted, task.num_demos)
+        if progress is not None and report.kept > before:
+            progress.put((task.name, report.kept - before))
+
+    if report.kept < task.num_demos:
+        raise DemoGenerationError(
+            f"{task.name}: only {report.converted} of {task.num_demos} demos after "
+            f"{report.seeds_tried} planner seeds ({report.planner_successes} plans succeeded); "
+            "raise demo_seed_budget in the suite file"
+        )
+    parts = [load_demos(c) for c in chunks]
+    td = torch.cat([p.to_tensordict() for p in parts])
+    # keep the first num_demos episodes in seed order, renumbered 0..num_demos-1
+    seeds_in_order = torch.unique_consecutive(td["seed"])
+    keep = torch.isin(td["seed"], seeds_in_order[: task.num_demos])
+    td = td[keep]
+    td["episode"] = torch.unique_consecutive(td["seed"], return_inverse=True)[1]
+    report.transitions = int(td.batch_size[0])
+    report.seconds = time.time() - t0
+    save_demos(td, entry, {"task": task.name, "env_id": task.env_id, "obs_mode": task.obs_mode,
+                           "control_mode": task.control_mode,
+                           "seeds": seeds_in_order[: task.num_demos].tolist(),
+                           "report": asdict(report)})
+    shutil.rmtree(work, ignore_errors=True)
+    return report
+
+
+def _worker(task, root, progress) -> TaskReport:
+    os.environ.setdefault("TQDM_DISABLE", "1")  # ManiSkill's own bars would interleave
+    torch.set_num_threads(1)
+    return generate_task(task, root, progress)
+
+
+def generate_suite(suite, root: Path | None = None, workers: int = 2, tasks=None) -> list[TaskReport]:
+    """Generate every task's demos, ``workers`` tasks at a time, with one progress bar."""
+    from tqdm import tqdm
+
+    root = root or cache_root()
+    todo = [suite.task(t) for t in tasks] if tasks else list(suite.tasks)
+    reports: dict[str, TaskReport] = {}
+    pending = []
+    for t in todo:
+        manifest = read_manifest(demo_entry(t, root))
+        if manifest is not None:
+            reports[t.name] = TaskReport(**{**manifest["report"], "cached": True})
+        else:
+            pending.append(t)
+    total = sum(t.num_demos for t in pending)
+    errors = []
+    if pending:
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager:
+            queue = manager.Queue()
+            bar = tqdm(total=total, desc=f"demos {suite.name}", unit="demo", dynamic_ncols=True)
+            with ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx) as pool:
+                futures = {pool.submit(_worker, t, root, queue): t for t in pending}
+                remaining = set(futures)
+                while remaining:
+                    while not queue.empty():
+                        name, n = queue.get()
+                        bar.update(n)
+                        bar.set_postfix_str(name)
+                    finished = [f for f in remaining if f.done()]
+                    for f in finished:
+                        remaining.discard(f)
+                        t = futures[f]
+                        try:
+                            reports[t.name] = f.result()
+                        except Exception as err:  # noqa: BLE001 - report every task's failure
+                            errors.append(f"{t.name}: {err}")
+                    if remaining:
+                        time.sleep(0.2)
+                while not queue.empty():
+                    bar.update(queue.get()[1])
+            bar.close()
+    if errors:
+        raise DemoGenerationError("demo generation failed for:\n  " + "\n  ".join(errors))
+    return [reports[t.name] for t in todo]
+
+
+def format_reports(reports: list[TaskReport]) -> str:
+    rows = ["| task | demos | planner success | conversion yield | transitions | seconds | cached |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in reports:
+        rows.append(f"| {r.task} | {r.kept} | {r.planner_successes}/{r.seeds_tried} "
+                    f"({r.planner_success_rate:.2f}) | {r.converted}/{r.planner_successes} "
+                    f"({r.conversion_yield:.2f}) | {r.transitions} | {r.seconds:.1f} | {r.cached} |")
+    return "\n".join(rows)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="Generate a suite's expert demonstrations.")
+    parser.add_argument("--suite", required=True, help="suite YAML, e.g. envs/mini.yaml")
+    parser.add_argument("--workers", type=int, default=2, help="tasks generated in parallel")
+    parser.add_argument("--tasks", nargs="*", help="only these tasks (names)")
+    parser.add_argument("--cache", type=Path, default=None, help="cache root (default $TOPIC_RL_CACHE)")
+    parser.add_argument("--json", action="store_true", help="print the reports as JSON too")
+    args = parser.parse_args(argv)
+
+    from topic_rl.envs.suite import SuiteError, load_suite
+
+    try:
+        suite = load_suite(args.suite)
+        t0 = time.time()
+        reports = generate_suite(suite, args.cache, args.workers, args.tasks)
+    except (SuiteError, FileNotFoundError, KeyError, DemoCacheError, DemoGenerationError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(format_reports(reports))
+    print(f"total: {sum(r.kept for r in reports)} demos, {time.time() - t0:.1f} s wall; cache "
+          f"{(args.cache or cache_root()) / 'demos'}")
+    if args.json:
+        print(json.dumps([asdict(r) for r in reports]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,70 @@
+"""Build TorchRL environments for suite tasks (single, or one process per core for CPU eval).
+
+Example:
+    >>> from topic_rl.envs import load_suite, make_env
+    >>> suite = load_suite("envs/mini.yaml")
+    >>> env = make_env(suite.tasks[0], suite)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+from torchrl.envs import EnvBase, ParallelEnv
+
+from topic_rl.envs.maniskill import ManiSkillEnv
+from topic_rl.envs.suite import Suite, TaskSpec
+
+
+def make_env(
+    task: TaskSpec,
+    suite: Suite,
+    *,
+    num_envs: int = 1,
+    sim_backend: str | None = None,
+    render_mode: str | None = None,
+    instruction_id: int | None = None,
+    **overrides,
+) -> ManiSkillEnv:
+    """A :class:`ManiSkillEnv` with the task's controller, obs mode and episode limit.
+
+    ``instruction_id`` selects a paraphrase (default: the task's main instruction).
+    ``overrides`` replace any of ``obs_mode``, ``control_mode``, ``max_episode_steps``.
+    """
+    kwargs = dict(
+        obs_mode=task.obs_mode,
+        control_mode=task.control_mode,
+        max_episode_steps=task.max_episode_steps,
+    )
+    kwargs.update(overrides)
+    return ManiSkillEnv(
+        task.env_id,
+        num_envs=num_envs,
+        sim_backend=sim_backend or ("gpu" if num_envs > 1 else suite.sim_backend),
+        render_mode=render_mode,
+        instruction=task.instruction_id if instruction_id is None else instruction_id,
+        num_instructions=len(suite.instructions),
+        action_dim=suite.action_dim,
+        env_kwargs=task.env_kwargs(),
+        **kwargs,
+    )
+
+
+def _make_worker_env(task: TaskSpec, suite: Suite, kwargs: dict) -> ManiSkillEnv:
+    # one thread per process: two processes with two threads each oversubscribe two cores
+    torch.set_num_threads(1)
+    return make_env(task, suite, **kwargs)
+
+
+def make_parallel_env(
+    task: TaskSpec, suite: Suite, num_workers: int = 2, **kwargs
+) -> EnvBase:
+    """``num_workers`` CPU-physics copies of a task in subprocesses (TorchRL ``ParallelEnv``).
+
+    With ``num_workers=1`` this returns a plain in-process env.
+    """
+    if num_workers <= 1:
+        return make_env(task, suite, **kwargs)
+    fn = functools.partial(_make_worker_env, task, suite, kwargs)
+    return ParallelEnv(num_workers, fn, mp_start_method="spawn")

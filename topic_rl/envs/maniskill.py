@@ -1,0 +1,247 @@
+"""ManiSkill3 tasks as TorchRL environments.
+
+:class:`ManiSkillEnv` drives a ManiSkill3 environment directly (no numpy round trip: ManiSkill
+already returns torch tensors) and exposes it as a TorchRL :class:`~torchrl.envs.EnvBase`.
+
+- CPU physics with ``num_envs=1`` gives an unbatched env (``batch_size=[]``); GPU-parallel
+  physics (``num_envs>1``) gives ``batch_size=[num_envs]`` with partial resets.
+- ``observation`` is a tensor for ``obs_mode="state"`` and a nested TensorDict for
+  ``state_dict`` and ``rgbd`` (every camera under ``sensor_data``).
+- Every transition carries ``reward``, ``done``/``terminated``/``truncated``, ``success``
+  (ManiSkill's ``info["success"]``) and ``instruction``: an int index into the suite's
+  instruction table, constant for an env, so no Python string enters the hot path.
+- A reset TensorDict may carry ``episode_seed`` (int64, one per env) to reset ManiSkill with
+  that seed, which is how fixed evaluation and demonstration seeds are replayed.
+
+Example:
+    >>> from topic_rl.envs import ManiSkillEnv
+    >>> env = ManiSkillEnv("PickCube-v1", control_mode="pd_joint_pos", max_episode_steps=100)
+    >>> td = env.rollout(10)
+    >>> td["next", "success"].shape
+    torch.Size([10, 1])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+import topic_rl.envs.vulkan  # noqa: F401  (sets up Vulkan before sapien loads)
+
+OBS_MODES = ("state", "state_dict", "rgbd", "rgb", "depth")
+
+
+def _spec_for(value: torch.Tensor, shape: torch.Size, device) -> Any:
+    if value.dtype == torch.bool:
+        return Categorical(2, shape=shape, dtype=torch.bool, device=device)
+    if value.dtype == torch.uint8:
+        return Bounded(0, 255, shape=shape, dtype=torch.uint8, device=device)
+    return Unbounded(shape=shape, dtype=value.dtype, device=device)
+
+
+def _obs_spec(obs: Any, batch: torch.Size, device) -> Any:
+    """Spec of one observation from a sample; ``obs`` has ManiSkill's leading env dim."""
+    if isinstance(obs, Mapping):
+        return Composite(
+            {k: _obs_spec(v, batch, device) for k, v in obs.items()}, shape=batch, device=device
+        )
+    return _spec_for(obs, batch + obs.shape[1:], device)
+
+
+def _to_td(obs: Any, batch_size: torch.Size, batched: bool) -> Any:
+    if isinstance(obs, Mapping):
+        return TensorDict(
+            {k: _to_td(v, batch_size, batched) for k, v in obs.items()}, batch_size=batch_size
+        )
+    return obs if batched else obs[0]
+
+
+class ManiSkillEnv(EnvBase):
+    """A ManiSkill3 task as a TorchRL environment.
+
+    Args:
+        env_id: ManiSkill environment id, e.g. ``"PickCube-v1"``.
+
+    Keyword Args:
+        obs_mode: ``"state"`` (flat vector), ``"state_dict"`` (nested TensorDict) or a camera
+            mode (``"rgbd"``, ``"rgb"``, ``"depth"``: nested, every camera).
+        control_mode: ManiSkill controller, e.g. ``"pd_joint_pos"`` or ``"pd_ee_delta_pose"``.
+        num_envs: number of parallel sub-environments. ``1`` on CPU physics gives an unbatched
+            env; ``>1`` needs GPU physics (``sim_backend="gpu"``).
+        sim_backend: ``"cpu"``, ``"gpu"`` or ``"auto"`` (GPU when ``num_envs > 1``).
+        max_episode_steps: time limit; ``None`` keeps the task's registered limit.
+        instruction: index of this task's instruction in the suite's instruction table.
+        num_instructions: size of that table (the spec's upper bound).
+        render_mode: ManiSkill render mode (``"rgb_array"`` to record videos).
+        action_dim: width of the suite's shared action space. A task whose controller has
+            fewer dimensions (e.g. ``panda_stick`` has no gripper) ignores the trailing ones.
+        env_kwargs: extra keyword arguments for ``gym.make``.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        *,
+        obs_mode: str = "state",
+        control_mode: str = "pd_joint_pos",
+        num_envs: int = 1,
+        sim_backend: str = "auto",
+        max_episode_steps: int | None = None,
+        instruction: int = 0,
+        num_instructions: int = 1,
+        render_mode: str | None = None,
+        action_dim: int | None = None,
+        env_kwargs: dict | None = None,
+    ) -> None:
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode={obs_mode!r} is not one of {OBS_MODES}")
+        if sim_backend == "auto":
+            sim_backend = "gpu" if num_envs > 1 else "cpu"
+        if sim_backend == "cpu" and num_envs != 1:
+            raise ValueError(
+                f"num_envs={num_envs} needs GPU physics (sim_backend='gpu'); on CPU use "
+                "num_envs=1 and topic_rl.envs.make_parallel_env for several processes"
+            )
+        if not 0 <= instruction < num_instructions:
+            raise ValueError(f"instruction={instruction} outside [0, {num_instructions})")
+        if env_id not in gym.registry:
+            raise ValueError(f"unknown ManiSkill task {env_id!r}; registered Panda tasks include "
+                             "PickCube-v1, StackCube-v1, PushCube-v1 (see docs/tasks.md)")
+        kwargs = dict(
+            obs_mode=obs_mode,
+            control_mode=control_mode,
+            num_envs=num_envs,
+            sim_backend=sim_backend,
+            render_mode=render_mode,
+            **(env_kwargs or {}),
+        )
+        if max_episode_steps is not None:
+            kwargs["max_episode_steps"] = max_episode_steps
+        self._env = gym.make(env_id, **kwargs)
+        base = self._env.unwrapped
+        self._batched = num_envs > 1
+        device = torch.device(base.device)
+        batch_size = torch.Size([num_envs]) if self._batched else torch.Size([])
+        super().__init__(device=device, batch_size=batch_size)
+        self.env_id = env_id
+        self.obs_mode = obs_mode
+        self.control_mode = control_mode
+        self.num_envs = num_envs
+        self.max_episode_steps = max_episode_steps or gym.registry[env_id].max_episode_steps
+        self._instruction = torch.full(batch_size, instruction, dtype=torch.int64, device=device)
+        self._pending_seed: int | None = None
+
+        obs, _ = self._env.reset(seed=0)
+        space = base.single_action_space
+        self.native_action_dim = int(space.shape[-1])
+        width = action_dim or self.native_action_dim
+        if width < self.native_action_dim:
+            raise ValueError(
+                f"{env_id} with {control_mode} has {self.native_action_dim} action dims, more "
+                f"than the suite's action_dim={action_dim}: raise action_dim in the suite file"
+            )
+        pad = width - self.native_action_dim
+        low = torch.cat([torch.as_tensor(space.low), -torch.ones(pad)]).to(device)
+        high = torch.cat([torch.as_tensor(space.high), torch.ones(pad)]).to(device)
+        self.action_spec = Bounded(
+            low.expand(batch_size + (width,)),
+            high.expand(batch_size + (width,)),
+            shape=batch_size + (width,),
+            dtype=torch.float32,
+            device=device,
+        )
+        self.observation_spec = Composite(
+            observation=_obs_spec(obs, batch_size, device),
+            instruction=Categorical(num_instructions, shape=batch_size, dtype=torch.int64, device=device),
+            shape=batch_size,
+            device=device,
+        )
+        flag = Categorical(2, shape=batch_size + (1,), dtype=torch.bool, device=device)
+        self.reward_spec = Unbounded(shape=batch_size + (1,), dtype=torch.float32, device=device)
+        self.done_spec = Composite(
+            done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(),
+            shape=batch_size, device=device,
+        )
+        # success is reported with the done flags: it is a per-step outcome of the task
+        self.full_done_spec["success"] = flag.clone()
+
+    # ----------------------------------------------------------------------------- helpers
+    @property
+    def maniskill_env(self):
+        """The underlying ManiSkill (gymnasium) environment."""
+        return self._env
+
+    @property
+    def base_env(self):
+        """The unwrapped ManiSkill ``BaseEnv``."""
+        return self._env.unwrapped
+
+    def _flags(self, terminated: torch.Tensor, truncated: torch.Tensor, success: torch.Tensor):
+        shape = self.batch_size + (1,)
+        terminated = terminated.reshape(shape)
+        truncated = truncated.reshape(shape)
+        return {
+            "terminated": terminated,
+            "truncated": truncated,
+            "done": terminated | truncated,
+            "success": success.reshape(shape).to(torch.bool),
+        }
+
+    def _pack(self, obs: Any, extra: dict) -> TensorDictBase:
+        return TensorDict(
+            {"observation": _to_td(obs, self.batch_size, self._batched),
+             "instruction": self._instruction, **extra},
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    # -------------------------------------------------------------------------- EnvBase API
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        seed: Any = None
+        options: dict = {}
+        if tensordict is not None:
+            if "episode_seed" in tensordict.keys():
+                seed = tensordict.get("episode_seed").reshape(-1).tolist()
+                seed = seed if self._batched else seed[0]
+            reset_mask = tensordict.get("_reset", None)
+            if self._batched and reset_mask is not None:
+                idx = reset_mask.reshape(self.num_envs).nonzero().squeeze(-1)
+                options["env_idx"] = idx
+                if seed is not None:
+                    seed = [seed[i] for i in idx.tolist()]
+        if seed is None and self._pending_seed is not None:
+            seed, self._pending_seed = self._pending_seed, None
+        obs, info = self._env.reset(seed=seed, options=options)
+        zeros = torch.zeros(self.batch_size + (1,), dtype=torch.bool, device=self.device)
+        success = info.get("success")
+        success = zeros if success is None else torch.as_tensor(success, device=self.device)
+        return self._pack(obs, self._flags(zeros, zeros, success))
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")[..., : self.native_action_dim]
+        if not self._batched:
+            action = action.unsqueeze(0)
+        obs, reward, terminated, truncated, info = self._env.step(action)
+        out = self._flags(terminated, truncated, info["success"])
+        out["reward"] = reward.reshape(self.batch_size + (1,)).to(torch.float32)
+        return self._pack(obs, out)
+
+    def _set_seed(self, seed: int | None) -> None:
+        # ManiSkill seeds its main RNG at the next reset; later unseeded resets draw episode
+        # seeds from it, so one seed fixes the whole sequence of episodes.
+        self._pending_seed = seed
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        env = getattr(self, "_env", None)
+        if env is not None:
+            env.close()
+            self._env = None
+        super().close(raise_if_closed=raise_if_closed)

@@ -1,0 +1,283 @@
+"""FSAIL suites: the tasks, their instructions, split, demo counts and seeds, read from YAML.
+
+A suite file (``envs/*.yaml``) has suite-wide ``defaults`` that each task may override, and a
+list of ``tasks``, each ``split: base`` or ``split: incremental``. :func:`load_suite` validates
+every field and fails with a :class:`SuiteError` that names the file, the field and the form
+expected, so a typo never becomes a silently different benchmark.
+
+Example:
+    >>> from topic_rl.envs.suite import load_suite
+    >>> suite = load_suite("envs/mini.yaml")
+    >>> [t.name for t in suite.base_tasks]  # doctest: +SKIP
+    ['PushCube', 'PickCube', 'StackCube']
+    >>> suite.instructions[suite.task("PushCube").instruction_id]  # doctest: +SKIP
+    'push the cube to the goal region'
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+SPLITS = ("base", "incremental")
+OBS_MODES = ("state", "state_dict", "rgbd", "rgb", "depth")
+
+# the fields a task must end up with (from its own entry or the suite's defaults)
+_TASK_FIELDS = {
+    "env_id": (str, "a ManiSkill environment id such as 'PickCube-v1'"),
+    "split": (str, f"one of {SPLITS}"),
+    "instruction": (str, "a non-empty instruction string"),
+    "paraphrases": (list, "a list of at least 3 distinct instruction strings"),
+    "control_mode": (str, "a ManiSkill controller name such as 'pd_ee_delta_pose'"),
+    "obs_mode": (str, f"one of {OBS_MODES}"),
+    "max_episode_steps": (int, "a positive integer (steps)"),
+    "num_demos": (int, "a positive integer (base: demos per task; incremental: the shot pool)"),
+    "demo_seed": (int, "a non-negative integer (first planner seed)"),
+    "demo_seed_budget": (int, "a positive integer (planner seeds tried at most)"),
+    "eval_seed": (int, "a non-negative integer (first evaluation seed)"),
+    "eval_episodes": (int, "a positive integer"),
+    "eval_repeats": (int, "a positive integer"),
+}
+_OPTIONAL_TASK_FIELDS = {"robot_uids": (str, "a ManiSkill robot id such as 'panda_stick'")}
+_SUITE_FIELDS = {"name", "description", "defaults", "tasks", "shots", "sim_backend", "action_dim"}
+
+
+class SuiteError(ValueError):
+    """A suite file with a missing or malformed field."""
+
+    def __init__(self, path: str | Path, where: str, expected: str, got: Any = None):
+        msg = f"{path}: {where}: expected {expected}"
+        if got is not None:
+            msg += f", got {got!r}"
+        super().__init__(msg)
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One task of a suite, fully resolved (defaults applied)."""
+
+    name: str
+    env_id: str
+    split: str
+    instruction: str
+    paraphrases: tuple[str, ...]
+    control_mode: str
+    obs_mode: str
+    max_episode_steps: int
+    num_demos: int
+    demo_seed: int
+    demo_seed_budget: int
+    eval_seed: int
+    eval_episodes: int
+    eval_repeats: int
+    instruction_id: int = 0
+    paraphrase_ids: tuple[int, ...] = ()
+    robot_uids: str | None = None
+
+    @property
+    def eval_seeds(self) -> range:
+        """Evaluation seeds: ``eval_repeats`` blocks of ``eval_episodes`` seeds."""
+        return range(self.eval_seed, self.eval_seed + self.eval_episodes * self.eval_repeats)
+
+    @property
+    def demo_seeds(self) -> range:
+        """Seeds the planner may try, in order, until ``num_demos`` succeed."""
+        return range(self.demo_seed, self.demo_seed + self.demo_seed_budget)
+
+    def env_kwargs(self) -> dict:
+        """Extra ``gym.make`` keyword arguments of this task (e.g. its robot)."""
+        return {"robot_uids": self.robot_uids} if self.robot_uids else {}
+
+    def demo_key(self, obs_mode: str | None = None, control_mode: str | None = None) -> str:
+        """Cache key of this task's demos: any change to what they depend on changes it."""
+        import importlib.metadata as md
+
+        from topic_rl.data.version import DEMO_FORMAT_VERSION
+
+        payload = {
+            "env_id": self.env_id,
+            "robot_uids": self.robot_uids,
+            "obs_mode": obs_mode or self.obs_mode,
+            "control_mode": control_mode or self.control_mode,
+            "num_demos": self.num_demos,
+            "demo_seed": self.demo_seed,
+            "demo_seed_budget": self.demo_seed_budget,
+            "mani_skill": md.version("mani-skill"),
+            "format": DEMO_FORMAT_VERSION,
+        }
+        digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
+        return f"{self.name}-{digest}"
+
+
+@dataclass(frozen=True)
+class Suite:
+    """An FSAIL suite: base tasks (session 0) and incremental tasks (sessions 1..T, in order)."""
+
+    name: str
+    path: str
+    tasks: tuple[TaskSpec, ...]
+    instructions: tuple[str, ...]
+    shots: tuple[int, ...] = (1, 5)
+    sim_backend: str = "cpu"
+    action_dim: int | None = None
+    description: str = ""
+    raw: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def base_tasks(self) -> tuple[TaskSpec, ...]:
+        return tuple(t for t in self.tasks if t.split == "base")
+
+    @property
+    def incremental_tasks(self) -> tuple[TaskSpec, ...]:
+        return tuple(t for t in self.tasks if t.split == "incremental")
+
+    def task(self, name: str) -> TaskSpec:
+        for t in self.tasks:
+            if t.name == name or t.env_id == name:
+                return t
+        raise KeyError(f"{self.path}: no task {name!r}; tasks are {[t.name for t in self.tasks]}")
+
+    def task_of_instruction(self, instruction_id: int) -> TaskSpec:
+        """The task an instruction (main or paraphrase) belongs to."""
+        for t in self.tasks:
+            if instruction_id == t.instruction_id or instruction_id in t.paraphrase_ids:
+                return t
+        raise KeyError(f"instruction id {instruction_id} is not in suite {self.name!r}")
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "path": self.path, "shots": list(self.shots),
+                "tasks": [asdict(t) for t in self.tasks]}
+
+
+def _check_type(path, where, value, typ, expected):
+    if typ is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, typ)
+    if not ok:
+        raise SuiteError(path, where, expected, value)
+
+
+def _resolve_task(path: Path, i: int, entry: Any, defaults: dict) -> dict:
+    where = f"tasks[{i}]"
+    if not isinstance(entry, dict):
+        raise SuiteError(path, where, "a mapping with at least 'name', 'env_id', 'split'", entry)
+    name = entry.get("name")
+    if not isinstance(name, str) or not name:
+        raise SuiteError(path, f"{where}.name", "a non-empty task name", name)
+    where = f"tasks[{i}] ({name})"
+    known = set(_TASK_FIELDS) | set(_OPTIONAL_TASK_FIELDS) | {"name"}
+    for key in entry:
+        if key not in known:
+            raise SuiteError(path, f"{where}.{key}", f"one of the task fields {sorted(known)}",
+                             "an unknown field")
+    task = {**defaults, **entry}
+    for key, (typ, expected) in _TASK_FIELDS.items():
+        if key not in task:
+            raise SuiteError(path, f"{where}.{key}", f"{expected} (missing here and in defaults)")
+        _check_type(path, f"{where}.{key}", task[key], typ, expected)
+    for key, (typ, expected) in _OPTIONAL_TASK_FIELDS.items():
+        if task.get(key) is not None:
+            _check_type(path, f"{where}.{key}", task[key], typ, expected)
+    if task["split"] not in SPLITS:
+        raise SuiteError(path, f"{where}.split", f"one of {SPLITS}", task["split"])
+    if task["obs_mode"] not in OBS_MODES:
+        raise SuiteError(path, f"{where}.obs_mode", f"one of {OBS_MODES}", task["obs_mode"])
+    if not task["instruction"].strip():
+        raise SuiteError(path, f"{where}.instruction", "a non-empty instruction string", "")
+    para = task["paraphrases"]
+    if len(para) < 3 or not all(isinstance(p, str) and p.strip() for p in para) \
+            or len(set(para) | {task["instruction"]}) != len(para) + 1:
+        raise SuiteError(path, f"{where}.paraphrases",
+                         "at least 3 distinct non-empty strings, none equal to the instruction", para)
+    for key in ("max_episode_steps", "num_demos", "demo_seed_budget", "eval_episodes", "eval_repeats"):
+        if task[key] <= 0:
+            raise SuiteError(path, f"{where}.{key}", "a positive integer", task[key])
+    for key in ("demo_seed", "eval_seed"):
+        if task[key] < 0:
+            raise SuiteError(path, f"{where}.{key}", "a non-negative integer", task[key])
+    if task["demo_seed_budget"] < task["num_demos"]:
+        raise SuiteError(path, f"{where}.demo_seed_budget", f"at least num_demos={task['num_demos']}",
+                         task["demo_seed_budget"])
+    demo = range(task["demo_seed"], task["demo_seed"] + task["demo_seed_budget"])
+    ev = range(task["eval_seed"], task["eval_seed"] + task["eval_episodes"] * task["eval_repeats"])
+    if demo.start < ev.stop and ev.start < demo.stop:
+        raise SuiteError(path, f"{where}.eval_seed",
+                         f"evaluation seeds disjoint from the demo seeds [{demo.start}, {demo.stop})",
+                         f"[{ev.start}, {ev.stop})")
+    return task
+
+
+def load_suite(path: str | Path) -> Suite:
+    """Read and validate a suite YAML file (see ``envs/fsail15.yaml`` for the format)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such suite file; suites live in envs/ (e.g. envs/mini.yaml)")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise SuiteError(path, "YAML", "valid YAML", str(err).splitlines()[0]) from None
+    if not isinstance(raw, dict):
+        raise SuiteError(path, "top level", "a mapping with 'name', 'defaults' and 'tasks'", raw)
+    for key in raw:
+        if key not in _SUITE_FIELDS:
+            raise SuiteError(path, key, f"one of the suite fields {sorted(_SUITE_FIELDS)}", "an unknown field")
+    name = raw.get("name")
+    if not isinstance(name, str) or not name:
+        raise SuiteError(path, "name", "a non-empty suite name", name)
+    defaults = raw.get("defaults", {}) or {}
+    if not isinstance(defaults, dict):
+        raise SuiteError(path, "defaults", "a mapping of task fields", defaults)
+    for key in defaults:
+        if key not in _TASK_FIELDS and key not in _OPTIONAL_TASK_FIELDS:
+            raise SuiteError(path, f"defaults.{key}", f"one of the task fields {sorted(_TASK_FIELDS)}",
+                             "an unknown field")
+    entries = raw.get("tasks")
+    if not isinstance(entries, list) or not entries:
+        raise SuiteError(path, "tasks", "a non-empty list of tasks", entries)
+    shots = raw.get("shots", [1, 5])
+    if not isinstance(shots, list) or not all(isinstance(s, int) and s > 0 for s in shots):
+        raise SuiteError(path, "shots", "a list of positive integers such as [1, 5]", shots)
+
+    resolved = [_resolve_task(path, i, e, defaults) for i, e in enumerate(entries)]
+    names = [t["name"] for t in resolved]
+    if len(set(names)) != len(names):
+        raise SuiteError(path, "tasks", "unique task names", names)
+    if not any(t["split"] == "base" for t in resolved):
+        raise SuiteError(path, "tasks", "at least one task with split: base")
+    for t in resolved:
+        if t["split"] == "incremental" and t["num_demos"] < max(shots):
+            raise SuiteError(path, f"tasks ({t['name']}).num_demos",
+                             f"a shot pool of at least max(shots)={max(shots)}", t["num_demos"])
+    for key in ("control_mode", "obs_mode"):
+        values = {t[key] for t in resolved}
+        if len(values) != 1:
+            raise SuiteError(path, key, "one value shared by every task (one observation and "
+                             "action space for the whole suite)", sorted(values))
+    action_dim = raw.get("action_dim")
+    if action_dim is not None and (not isinstance(action_dim, int) or action_dim <= 0):
+        raise SuiteError(path, "action_dim", "a positive integer (the shared action width)", action_dim)
+    backend = raw.get("sim_backend", "cpu")
+    if backend not in ("cpu", "gpu", "auto"):
+        raise SuiteError(path, "sim_backend", "'cpu', 'gpu' or 'auto'", backend)
+
+    instructions: list[str] = []
+    tasks = []
+    for t in resolved:
+        iid = len(instructions)
+        instructions.append(t["instruction"])
+        pids = tuple(range(len(instructions), len(instructions) + len(t["paraphrases"])))
+        instructions.extend(t["paraphrases"])
+        tasks.append(TaskSpec(**{**t, "paraphrases": tuple(t["paraphrases"])},
+                              instruction_id=iid, paraphrase_ids=pids))
+    if len(set(instructions)) != len(instructions):
+        dup = sorted({s for s in instructions if instructions.count(s) > 1})
+        raise SuiteError(path, "instructions", "instructions unique across tasks", dup)
+    return Suite(name=name, path=str(path), tasks=tuple(tasks), instructions=tuple(instructions),
+                 shots=tuple(shots), sim_backend=backend, action_dim=action_dim, description=raw.get("description", ""),
+                 raw=raw)

@@ -38,6 +38,12 @@ def _as_td(value, batch: int):
     return value
 
 
+def _flag(group, key: str, steps: int) -> torch.Tensor:
+    if key in group:
+        return torch.from_numpy(np.asarray(group[key][()])).to(torch.bool).reshape(steps, 1)
+    return torch.zeros(steps, 1, dtype=torch.bool)
+
+
 def read_maniskill_trajectories(path: str | Path) -> list[tuple[dict, TensorDict]]:
     """Episodes of a ManiSkill trajectory file as ``(episode_json, transitions)`` pairs.
 
@@ -73,13 +79,7 @@ def read_maniskill_trajectories(path: str | Path) -> list[tuple[dict, TensorDict
                 obs = _as_td(_read_group(g["obs"]), t + 1)
                 if obs.batch_size[0] != t + 1:
                     raise DemoCacheError(f"{path}: {name} has {obs.batch_size[0]} observations for {t} actions; {_HINT}")
-
-                def flag(key, default=False):
-                    if key in g:
-                        return torch.from_numpy(np.asarray(g[key][()])).to(torch.bool).reshape(t, 1)
-                    return torch.full((t, 1), default, dtype=torch.bool)
-
-                terminated, truncated = flag("terminated"), flag("truncated")
+                terminated, truncated = _flag(g, "terminated", t), _flag(g, "truncated", t)
                 reward = (torch.from_numpy(np.asarray(g["rewards"][()])).float().reshape(t, 1)
                           if "rewards" in g else torch.zeros(t, 1))
                 td = TensorDict(
@@ -94,7 +94,7 @@ def read_maniskill_trajectories(path: str | Path) -> list[tuple[dict, TensorDict
                                 "terminated": terminated,
                                 "truncated": truncated,
                                 "done": terminated | truncated,
-                                "success": flag("success"),
+                                "success": _flag(g, "success", t),
                             },
                             batch_size=[t],
                         ),

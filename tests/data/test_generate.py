@@ -1,0 +1,104 @@
+import shutil
+
+import pytest
+import torch
+
+import topic_rl.data.generate as gen
+from topic_rl.data.generate import demo_entry, generate_task
+from topic_rl.data.store import load_demos, read_manifest
+from topic_rl.envs import make_env
+
+
+def test_generation_end_to_end(demo_cache, tiny_suite):
+    for task in tiny_suite.tasks:
+        td = load_demos(demo_entry(task, demo_cache))
+        manifest = read_manifest(demo_entry(task, demo_cache))
+        assert manifest["num_episodes"] == task.num_demos == 2
+        assert manifest["report"]["kept"] == 2
+        assert td["action"].shape[-1] == 7  # pd_ee_delta_pose
+        # every stored episode ends in success (only successful demos are kept)
+        last = torch.cat([td["step"][1:] == 0, torch.tensor([True])])
+        assert td["next", "success"][last].all()
+        assert td["episode"].unique().tolist() == [0, 1]
+
+
+def test_cached_generation_is_reused(demo_cache, tiny_suite):
+    report = generate_task(tiny_suite.task("PushCube"), demo_cache)
+    assert report.cached and report.kept == 2
+
+
+def test_stored_actions_replay_to_success_and_success_matches_maniskill(demo_cache, tiny_suite):
+    task = tiny_suite.task("PickCube")
+    td = load_demos(demo_entry(task, demo_cache))
+    env = make_env(task, tiny_suite)
+    for ep in range(2):
+        demo = td[td["episode"] == ep]
+        obs = env.reset(env.reset().empty().set("episode_seed", demo["seed"][0]))
+        # the env's observation entries are those of the stored demos
+        assert set(obs["observation"].keys(True, True)) == set(demo["observation"].keys(True, True))
+        assert torch.allclose(obs["observation", "agent", "qpos"], demo["observation", "agent", "qpos"][0], atol=1e-5)
+        successes = []
+        for t in range(len(demo)):
+            obs = env.step(obs.set("action", demo["action"][t]))["next"]
+            maniskill = env.base_env.evaluate()["success"].item()
+            assert obs["success"].item() == maniskill
+            successes.append(obs["success"].item())
+            if obs["done"].item():
+                break
+        assert any(successes), f"episode {ep} did not reproduce success"
+    env.close()
+
+
+def test_resume_after_interrupted_generation(tmp_path, tiny_suite, monkeypatch):
+    task = tiny_suite.task("PushCube")
+    calls = []
+    real_plan = gen._plan_chunk
+
+    def crashing_plan(task_, seeds, out_dir):
+        calls.append(seeds.start)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed")  # the run dies in its second chunk
+        return real_plan(task_, seeds, out_dir)
+
+    monkeypatch.setattr(gen, "_plan_chunk", crashing_plan)
+    with pytest.raises(KeyboardInterrupt):
+        generate_task(task, tmp_path, chunk_seeds=1)
+    entry = demo_entry(task, tmp_path)
+    assert read_manifest(entry) is None  # nothing complete to read back
+    with pytest.raises(Exception, match="no complete demo entry"):
+        load_demos(entry)
+
+    monkeypatch.setattr(gen, "_plan_chunk", lambda *a: (calls.append(a[1].start), real_plan(*a))[1])
+    report = generate_task(task, tmp_path, chunk_seeds=1)
+    assert calls == [0, 1, 1]  # chunk 0 was kept, chunk 1 redone
+    resumed = load_demos(entry).to_tensordict()
+
+    fresh_root = tmp_path / "fresh"
+    generate_task(task, fresh_root, chunk_seeds=1)
+    fresh = load_demos(demo_entry(task, fresh_root)).to_tensordict()
+    assert report.kept == 2
+    assert (resumed == fresh).all()
+    shutil.rmtree(fresh_root)
+
+
+def test_seed_budget_exhausted(tmp_path, tiny_suite, monkeypatch):
+    from dataclasses import replace
+
+    task = replace(tiny_suite.task("PushCube"), num_demos=3, demo_seed_budget=3)
+    monkeypatch.setattr(gen, "_plan_chunk", lambda t, seeds, out: (None, 0))
+    with pytest.raises(gen.DemoGenerationError, match="raise demo_seed_budget"):
+        generate_task(task, tmp_path, chunk_seeds=2)
+
+
+def test_cli_reports(demo_cache, tiny_suite_path, capsys):
+    rc = gen.main(["--suite", str(tiny_suite_path), "--cache", str(demo_cache)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "| PushCube | 2 |" in out and "cached" in out
+
+
+def test_cli_bad_suite(tmp_path, capsys):
+    bad = tmp_path / "s.yaml"
+    bad.write_text("name: s\ntasks: 3\n")
+    assert gen.main(["--suite", str(bad)]) == 2
+    assert f"{bad}: tasks: expected" in capsys.readouterr().err

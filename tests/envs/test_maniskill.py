@@ -1,0 +1,75 @@
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from topic_rl.envs import ManiSkillEnv, make_env
+
+
+@pytest.mark.parametrize(
+    "env_id, obs_mode, control_mode",
+    [("PickCube-v1", "state", "pd_joint_pos"), ("PushCube-v1", "state_dict", "pd_ee_delta_pose"),
+     ("StackCube-v1", "state_dict", "pd_joint_pos")],
+)
+def test_check_env_specs(env_id, obs_mode, control_mode):
+    env = ManiSkillEnv(env_id, obs_mode=obs_mode, control_mode=control_mode, max_episode_steps=20)
+    check_env_specs(env)
+    td = env.rollout(5)
+    assert td.batch_size == torch.Size([5])
+    assert td["next", "success"].dtype == torch.bool
+    assert td["instruction"].dtype == torch.int64
+    if obs_mode == "state_dict":
+        assert ("observation", "agent", "qpos") in td.keys(True)
+    env.close()
+
+
+def test_time_limit_truncates():
+    env = ManiSkillEnv("PushCube-v1", obs_mode="state", control_mode="pd_joint_pos", max_episode_steps=7)
+    td = env.rollout(20, break_when_any_done=True)
+    assert td.batch_size[0] == 7
+    assert td["next", "truncated"][-1].item() and td["next", "done"][-1].item()
+
+
+def test_instruction_and_action_padding(tiny_suite):
+    task = tiny_suite.task("PullCube")
+    env = make_env(task, tiny_suite, instruction_id=task.paraphrase_ids[1])
+    td = env.reset()
+    assert td["instruction"].item() == task.paraphrase_ids[1]
+    assert env.action_spec.shape == (7,) and env.native_action_dim == 7
+    env.close()
+    padded = ManiSkillEnv("PushCube-v1", control_mode="pd_ee_delta_pose", action_dim=9)
+    assert padded.action_spec.shape == (9,)
+    check_env_specs(padded)
+    with pytest.raises(ValueError, match="raise action_dim"):
+        ManiSkillEnv("PushCube-v1", control_mode="pd_ee_delta_pose", action_dim=3)
+
+
+def test_episode_seed_reproduces_initial_state():
+    env = ManiSkillEnv("PickCube-v1", obs_mode="state", control_mode="pd_joint_pos")
+    seed = torch.tensor(123)
+    a = env.reset(env.reset().empty().set("episode_seed", seed))["observation"]
+    env.rollout(3)
+    b = env.reset(env.reset().empty().set("episode_seed", seed))["observation"]
+    c = env.reset()["observation"]
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+
+
+def test_cpu_refuses_num_envs():
+    with pytest.raises(ValueError, match="needs GPU physics"):
+        ManiSkillEnv("PickCube-v1", num_envs=4, sim_backend="cpu")
+
+
+def test_unknown_task():
+    with pytest.raises(ValueError, match="unknown ManiSkill task 'NoSuchTask-v1'"):
+        ManiSkillEnv("NoSuchTask-v1")
+
+
+def test_parallel_env_runs_on_two_processes(tiny_suite):
+    from topic_rl.envs import make_parallel_env
+
+    env = make_parallel_env(tiny_suite.task("PushCube"), tiny_suite, num_workers=2,
+                            max_episode_steps=10)
+    td = env.rollout(10)
+    assert td.batch_size == torch.Size([2, 10])
+    assert td["next", "truncated"][:, -1].all()
+    env.close()

@@ -25,7 +25,8 @@ def test_action_chunks_pad_at_episode_end():
     # step 1 of episode 0: actions 1, 2, then padded (episode ends at index 2)
     assert torch.equal(td["action_is_pad"][1], torch.tensor([False, False, True]))
     assert torch.equal(td["action_chunk"][1, 2], td["action"][2])  # last action repeated
-    assert torch.equal(td["action_is_pad"][3], torch.tensor([False, True, True]))
+    assert torch.equal(td["action_is_pad"][3], torch.tensor([False, False, True]))
+    assert torch.equal(td["action_is_pad"][4], torch.tensor([False, True, True]))
     assert torch.equal(td["action_chunk"][3, 0], td["action"][3])  # never crosses into ep 0
     assert (td["action_chunk"][..., 2:] == 0).all()  # zero-padded to the shared width
 

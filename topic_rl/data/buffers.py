@@ -66,7 +66,6 @@ class TaskReplayBuffer(TensorDictReplayBuffer):
         td = demos.to_tensordict() if hasattr(demos, "to_tensordict") else demos.clone()
         td = add_action_chunks(td, horizon, action_dim)
         td["instruction"] = torch.full(td.batch_size, instruction, dtype=torch.int64)
-        td.get("next").pop("instruction", None)
         super().__init__(storage=TensorStorage(td), sampler=RandomSampler(), generator=generator)
         self.name = name
         self.num_episodes = int(td["episode"].max()) + 1 if len(td) else 0

@@ -65,6 +65,10 @@ def read_manifest(entry: Path) -> dict | None:
     return manifest
 
 
+def _file_sizes(folder: Path) -> dict[str, int]:
+    return {str(p.relative_to(folder)): p.stat().st_size for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
 def save_demos(td: TensorDictBase, entry: Path, manifest: dict) -> Path:
     """Write ``td`` memory-mapped to ``entry`` atomically, with ``manifest`` as its marker."""
     entry = Path(entry)
@@ -74,6 +78,7 @@ def save_demos(td: TensorDictBase, entry: Path, manifest: dict) -> Path:
     td.memmap(partial / "td", num_threads=0)
     manifest = {
         **manifest,
+        "files": _file_sizes(partial / "td"),
         "format": DEMO_FORMAT_VERSION,
         "num_transitions": int(td.batch_size[0]),
         "num_episodes": int(td["episode"].max().item()) + 1 if td.batch_size[0] else 0,
@@ -93,6 +98,14 @@ def load_demos(entry: Path, *, regenerate_hint: str = "") -> TensorDictBase:
     if manifest is None:
         raise DemoCacheError(
             f"{entry}: no complete demo entry here (missing or unreadable {MANIFEST}); {hint}"
+        )
+    # A memory map over a truncated file reads past its end (SIGBUS): check sizes first.
+    sizes = _file_sizes(entry / "td") if (entry / "td").is_dir() else {}
+    bad = sorted(k for k, v in manifest.get("files", {}).items() if sizes.get(k) != v)
+    if bad:
+        raise DemoCacheError(
+            f"{entry}: {len(bad)} data file(s) missing or truncated (e.g. {bad[0]}); "
+            f"delete the folder and {hint}"
         )
     try:
         td = TensorDict.load_memmap(entry / "td")

@@ -101,6 +101,8 @@ class ManiSkillEnv(EnvBase):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the tasks)
 
+        import topic_rl.envs.tasks  # noqa: F401  (registers the project's own tasks)
+
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode={obs_mode!r} is not one of {OBS_MODES}")
         if sim_backend == "auto":
@@ -233,6 +235,13 @@ class ManiSkillEnv(EnvBase):
         out = self._flags(terminated, truncated, info["success"])
         out["reward"] = reward.reshape(self.batch_size + (1,)).to(torch.float32)
         return self._pack(obs, out)
+
+    def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
+        """Uniform random action within the controller's bounds (cheaper than spec.rand)."""
+        if tensordict is None:
+            tensordict = TensorDict(batch_size=self.batch_size, device=self.device)
+        low, high = self.action_spec.space.low, self.action_spec.space.high
+        return tensordict.set("action", low + (high - low) * torch.rand(low.shape, device=self.device))
 
     def _set_seed(self, seed: int | None) -> None:
         # ManiSkill seeds its main RNG at the next reset; later unseeded resets draw episode

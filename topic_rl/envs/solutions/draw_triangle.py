@@ -1,0 +1,128 @@
+"""Motion-planning solution for ManiSkill3 ``DrawTriangle-v1`` (Panda with a stick).
+
+Strategy: the task draws a dot under the stick tip on every control step in which the tip is
+within a few millimetres of the canvas, and succeeds once every reference point of the goal
+triangle has a dot near it *and* no dot lies off the triangle. So the tip hovers above the
+first vertex, drops onto the canvas there, traces the three edges with straight-line (screw)
+motions at a constant height just above the canvas surface, and returns to the first vertex.
+The whole drawing is planned before the arm moves; if a straight-line plan hits a joint limit,
+another start vertex, drawing direction or stick yaw (the stick is symmetric) is tried.
+
+ManiSkill's shipped solution builds ``PandaStickMotionPlanningSolver``, whose ``__init__``
+forwards ``visualize_target_grasp_pose`` to ``BaseMotionPlanningSolver.__init__``, which has
+no such parameter (hence "takes from 2 to 8 positional arguments but 9 were given"). Here a
+small subclass of ``BaseMotionPlanningSolver`` passes the arguments correctly; it uses the
+base class' gripper-less ``follow_path`` (the stick has a 7-D ``pd_joint_pos`` action).
+
+The task places one dot per control step and has ``MAX_DOTS = 300`` dots, so an episode can
+never run past 300 steps (stepping further raises ``IndexError``); this plan takes 145-180.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import sapien
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.examples.motionplanning.base_motionplanner.motionplanner import (
+    BaseMotionPlanningSolver,
+)
+from transforms3d.euler import euler2quat
+
+HOVER_HEIGHT = 0.05
+"""Height of the stick tip above the canvas when moving to the first vertex (no dots)."""
+DRAW_CLEARANCE = 0.002
+"""Tip height above the canvas surface while drawing (dots appear below 8 mm)."""
+YAWS = (0.0, np.pi / 2, -np.pi / 2, np.pi)
+"""Stick yaws about its own axis to try, relative to the rest pose."""
+
+
+class PandaStickSolver(BaseMotionPlanningSolver):
+    """Planner for the gripper-less ``panda_stick`` robot (fixed ManiSkill stick solver)."""
+
+    MOVE_GROUP = "panda_hand_tcp"
+
+    def __init__(
+        self,
+        env: Any,
+        debug: bool = False,
+        vis: bool = False,
+        base_pose: Any = None,
+        print_env_info: bool = False,
+        joint_vel_limits: float = 0.9,
+        joint_acc_limits: float = 0.9,
+    ) -> None:
+        super().__init__(
+            env,
+            debug=debug,
+            vis=vis,
+            base_pose=base_pose,
+            print_env_info=print_env_info,
+            joint_vel_limits=joint_vel_limits,
+            joint_acc_limits=joint_acc_limits,
+        )
+
+
+def _plan_screw_chain(
+    planner: BaseMotionPlanningSolver, poses: list[sapien.Pose]
+) -> list[dict[str, Any]] | None:
+    """Straight-line plans through ``poses`` from the current qpos; ``None`` if any fails."""
+    qpos = planner.robot.get_qpos().cpu().numpy()[0].copy()
+    plans = []
+    for pose in poses:
+        result = planner.planner.plan_screw(
+            np.concatenate([pose.p, pose.q]), qpos, time_step=planner.base_env.control_timestep
+        )
+        if result["status"] != "Success":
+            return None
+        plans.append(result)
+        qpos = qpos.copy()
+        qpos[: result["position"].shape[1]] = result["position"][-1]
+    return plans
+
+
+def _candidate_strokes(corners: list[np.ndarray], rot: np.ndarray) -> list[list[sapien.Pose]]:
+    """Pose sequences (hover, touch down, three edges) for every start vertex, drawing
+    direction and stick yaw (the stick is symmetric about its axis); the default first."""
+    candidates = []
+    for yaw in YAWS:
+        q = (sapien.Pose(q=rot) * sapien.Pose(q=euler2quat(0, 0, yaw))).q
+        for first in range(3):
+            for step in (1, -1):
+                order = [corners[(first + step * k) % 3] for k in range(4)]
+                poses = [sapien.Pose(p=order[0] + np.array([0, 0, HOVER_HEIGHT]), q=q)]
+                poses += [sapien.Pose(p=c, q=q) for c in order]
+                candidates.append(poses)
+    return candidates
+
+
+def solve(env: Any, seed: int | None = None, debug: bool = False, vis: bool = False) -> Any:
+    """Draw the goal triangle; return the last step tuple, or -1 if planning fails."""
+    env.reset(seed=seed)
+    base_env: BaseEnv = env.unwrapped
+    planner = PandaStickSolver(
+        env,
+        debug=debug,
+        vis=vis,
+        base_pose=base_env.agent.robot.pose,
+        print_env_info=False,
+    )
+    rot = base_env.agent.tcp.pose.sp.q  # the stick points straight down at rest
+    draw_z = base_env.CANVAS_THICKNESS + DRAW_CLEARANCE
+    vertices = base_env.vertices[0].cpu().numpy().astype(np.float64)  # (3, 3)
+    corners = [np.array([v[0], v[1], draw_z]) for v in vertices]
+
+    # Plan the whole drawing before moving, so that a failed plan leaves no stray dots.
+    for poses in _candidate_strokes(corners, rot):
+        plans = _plan_screw_chain(planner, poses)
+        if plans is not None:
+            break
+    else:
+        print("DrawTriangle: no straight-line plan traces the triangle")
+        return -1
+    planner.render_wait()
+    for plan in plans:
+        res = planner.follow_path(plan)
+    planner.close()
+    return res

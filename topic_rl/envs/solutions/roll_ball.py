@@ -1,0 +1,215 @@
+"""Motion-planning solution for ManiSkill3 ``RollBall-v1`` (Panda).
+
+Strategy: the ball starts between the robot and the far end of the table, and the goal lies
+1.2-1.6 m beyond it, out of the arm's reach, so the ball has to be struck. The gripper is
+closed and yawed so that the flat side faces of the two fingertips face the goal direction
+``d`` (ball -> goal, in the table plane). The fingertips are placed just behind the ball at
+the height of its centre, and a short, fast straight-line (screw) stroke along ``d`` hits the
+ball through its centre, which sends it along ``d`` (heading error about 1 degree). The ball
+then rolls at an almost constant speed (its only loss is a small angular damping), so the arm
+holds still and the demo ends on the first step in which the ball is inside the goal region.
+
+The strike start is close to the robot base (0.25-0.42 m), where a straight-line approach
+from the rest pose often runs into joint limits. The whole approach (hover above the start,
+descend, stroke) is therefore planned before anything is executed, trying in turn: fingers
+vertical, then fingers tilted back towards the robot (the wrist leans away from the base;
+reachable almost everywhere, but the strike is less accurate), each for both fingertip yaws
+and a few hover heights, using straight-line motions only; and as a last resort RRTConnect
+to the hover pose with the ball as an obstacle (the planner otherwise ignores the ball and a
+sampled path can sweep through it).
+
+RollBall-v1's success is momentary: the ball rolls on through the goal and off the table, so
+the demo ends (and must be cut) at the first successful step. Like every module of this
+package, importing it imports ``topic_rl.envs`` first, which configures Vulkan for sapien.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import numpy as np
+import sapien
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.examples.motionplanning.panda.motionplanner import (
+    PandaArmMotionPlanningSolver,
+)
+
+FINGERTIP_HALF_DEPTH = 0.00875
+"""Half the fingertip pad thickness along the hand x axis (panda_v2.urdf: 17.5 mm)."""
+BACK_OFF = 0.04
+"""Gap between fingertips and ball before the stroke (run-up distance)."""
+FOLLOW_THROUGH = 0.06
+"""How far past the ball's initial centre the stroke ends."""
+HOVER_HEIGHTS = (0.1, 0.05, 0.15)
+"""Heights above the strike start to approach from, tried in order."""
+TILTS = (0.0, np.radians(30.0))
+"""Backward tilts of the fingers from vertical, tried in order."""
+BALL_CLEARANCE = 0.03
+"""Extra radius of the ball obstacle given to RRTConnect."""
+STRIKE_VEL_LIMIT = 2.0
+"""Joint velocity limit (rad/s) used to time-parameterise the stroke."""
+STRIKE_ACC_LIMIT = 15.0
+"""Joint acceleration limit (rad/s^2) used to time-parameterise the stroke."""
+MAX_ROLL_STEPS = 150
+"""Steps to wait for the ball to reach the goal after the stroke."""
+
+Plan = dict[str, Any]
+
+
+def _full_qpos(planner: PandaArmMotionPlanningSolver, arm_qpos: np.ndarray | None) -> np.ndarray:
+    """Robot qpos (arm + fingers) with the arm part replaced by ``arm_qpos``."""
+    qpos = planner.robot.get_qpos().cpu().numpy()[0].copy()
+    if arm_qpos is not None:
+        qpos[: len(arm_qpos)] = arm_qpos
+    return qpos
+
+
+def _plan_screw(
+    planner: PandaArmMotionPlanningSolver, pose: sapien.Pose, arm_qpos: np.ndarray | None
+) -> Plan | None:
+    """Straight-line plan to ``pose`` from ``arm_qpos`` (default: the current qpos)."""
+    result = planner.planner.plan_screw(
+        np.concatenate([pose.p, pose.q]),
+        _full_qpos(planner, arm_qpos),
+        time_step=planner.base_env.control_timestep,
+    )
+    return result if result["status"] == "Success" else None
+
+
+def _plan_rrt_around_ball(
+    planner: PandaArmMotionPlanningSolver, pose: sapien.Pose, ball_p: np.ndarray, radius: float
+) -> Plan | None:
+    """RRTConnect from the current qpos to ``pose``, treating the ball as an obstacle."""
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(512, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    planner.planner.update_point_cloud(ball_p + dirs * radius)
+    result = planner.planner.plan_qpos_to_pose(
+        np.concatenate([pose.p, pose.q]),
+        _full_qpos(planner, None),
+        time_step=planner.base_env.control_timestep,
+        use_point_cloud=True,
+        wrt_world=True,
+    )
+    return result if result["status"] == "Success" else None
+
+
+def _plan_rest(
+    planner: PandaArmMotionPlanningSolver, to_above: Plan, start: sapien.Pose, end: sapien.Pose
+) -> list[Plan] | None:
+    """Plan descend (hover -> start) and the fast stroke (start -> end) after ``to_above``."""
+    to_start = _plan_screw(planner, start, to_above["position"][-1])
+    if to_start is None:
+        return None
+    mp = planner.planner
+    vel, acc = mp.joint_vel_limits, mp.joint_acc_limits
+    mp.joint_vel_limits = np.full_like(vel, STRIKE_VEL_LIMIT)
+    mp.joint_acc_limits = np.full_like(acc, STRIKE_ACC_LIMIT)
+    try:
+        stroke = _plan_screw(planner, end, to_start["position"][-1])
+    finally:
+        mp.joint_vel_limits, mp.joint_acc_limits = vel, acc
+    if stroke is None:
+        return None
+    return [to_above, to_start, stroke]
+
+
+def _strike_poses(
+    base_env: BaseEnv, d: np.ndarray, tilt: float, flip: bool
+) -> tuple[sapien.Pose, sapien.Pose, list[sapien.Pose]]:
+    """Stroke start and end TCP poses, and hover poses above the start."""
+    ball_p = base_env.ball.pose.sp.p
+    r = base_env.ball_radius
+    z = np.array([0.0, 0.0, 1.0])
+    approaching = -z * np.cos(tilt) - d * np.sin(tilt)  # fingertips point down (and back)
+    normal = d * np.cos(tilt) - z * np.sin(tilt)  # fingertip side-face normal, towards the ball
+    closing = np.cross(approaching, normal)  # horizontal, perpendicular to d
+    tcp_y = base_env.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
+    if (closing @ tcp_y < 0) != flip:  # unflipped: the yaw nearer the current hand yaw
+        closing = -closing
+    center = np.r_[ball_p[:2], r]
+    contact = center - normal * (r + FINGERTIP_HALF_DEPTH)  # TCP when the face touches the ball
+    start = contact - d * BACK_OFF
+    end = contact + d * (r + FINGERTIP_HALF_DEPTH + FOLLOW_THROUGH)
+
+    def pose(p: np.ndarray) -> sapien.Pose:
+        return base_env.agent.build_grasp_pose(approaching, closing, p)
+
+    hovers = [pose(start + z * h) for h in HOVER_HEIGHTS]
+    return pose(start), pose(end), hovers
+
+
+def _plan_approach_and_stroke(planner: PandaArmMotionPlanningSolver) -> list[Plan] | None:
+    """First complete plan (to hover, descend, stroke) among the candidate strikes."""
+    base_env: BaseEnv = planner.base_env
+    ball_p = base_env.ball.pose.sp.p
+    goal_p = base_env.goal_region.pose.sp.p
+    d = np.r_[goal_p[:2] - ball_p[:2], 0.0]
+    d /= np.linalg.norm(d)
+    candidates = [
+        _strike_poses(base_env, d, tilt, flip)
+        for tilt, flip in itertools.product(TILTS, (False, True))
+    ]
+    # Straight-line motions only.
+    for start, end, hovers in candidates:
+        for above in hovers:
+            to_above = _plan_screw(planner, above, None)
+            if to_above is not None:
+                plans = _plan_rest(planner, to_above, start, end)
+                if plans is not None:
+                    return plans
+    # Last resort: a sampled path to the first hover pose that keeps clear of the ball.
+    radius = base_env.ball_radius + BALL_CLEARANCE
+    for start, end, hovers in candidates:
+        to_above = _plan_rrt_around_ball(planner, hovers[0], ball_p, radius)
+        if to_above is not None:
+            plans = _plan_rest(planner, to_above, start, end)
+            if plans is not None:
+                return plans
+    return None
+
+
+def _wait_for_goal(planner: PandaArmMotionPlanningSolver, max_steps: int) -> Any:
+    """Hold the arm still until ``info["success"]``; return the last step tuple."""
+    qpos = planner.robot.get_qpos()[0, : len(planner.planner.joint_vel_limits)].cpu().numpy()
+    if planner.control_mode == "pd_joint_pos":
+        action = np.hstack([qpos, planner.gripper_state])
+    else:  # pd_joint_pos_vel
+        action = np.hstack([qpos, qpos * 0, planner.gripper_state])
+    res = None
+    for _ in range(max_steps):
+        res = planner.env.step(action)
+        planner.elapsed_steps += 1
+        if planner.vis:
+            planner.base_env.render_human()
+        if bool(res[-1]["success"].item()):
+            break
+    return res
+
+
+def solve(env: Any, seed: int | None = None, debug: bool = False, vis: bool = False) -> Any:
+    """Strike the ball towards the goal; return the last step tuple, or -1 if planning fails."""
+    env.reset(seed=seed)
+    base_env: BaseEnv = env.unwrapped
+    planner = PandaArmMotionPlanningSolver(
+        env,
+        debug=debug,
+        vis=vis,
+        base_pose=base_env.agent.robot.pose,
+        visualize_target_grasp_pose=vis,
+        print_env_info=False,
+    )
+    plans = _plan_approach_and_stroke(planner)
+    if plans is None:
+        print("RollBall: no approach and stroke could be planned")
+        return -1
+
+    planner.close_gripper()
+    planner.render_wait()
+    for plan in plans:  # the last one is the stroke
+        res = planner.follow_path(plan)
+    if not bool(res[-1]["success"].item()):
+        res = _wait_for_goal(planner, MAX_ROLL_STEPS)
+    planner.close()
+    return res

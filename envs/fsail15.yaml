@@ -113,7 +113,7 @@ tasks:
     env_id: PokeCube-v1
     split: incremental
     num_demos: 10
-    max_episode_steps: 300
+    max_episode_steps: 250
     instruction: use the peg to poke the cube to the goal
     paraphrases:
       - grab the peg and push the cube onto the target with it
@@ -123,7 +123,7 @@ tasks:
     env_id: RollBall-v1
     split: incremental
     num_demos: 10
-    max_episode_steps: 200
+    max_episode_steps: 300
     instruction: roll the ball into the goal region
     paraphrases:
       - push the ball so that it rolls onto the target
@@ -143,7 +143,7 @@ tasks:
     env_id: DrawTriangle-v1
     split: incremental
     num_demos: 10
-    max_episode_steps: 500
+    max_episode_steps: 300     # the task holds 300 dots: it cannot step further
     instruction: draw the triangle on the table
     paraphrases:
       - trace the triangle outline with the stick
@@ -153,7 +153,7 @@ tasks:
     env_id: DrawSVG-v1
     split: incremental
     num_demos: 10
-    max_episode_steps: 600
+    max_episode_steps: 500     # the task tracks 500 dots: it cannot step further
     instruction: draw the shape shown on the table
     paraphrases:
       - trace the outline of the figure with the stick

@@ -73,3 +73,15 @@ def test_parallel_env_runs_on_two_processes(tiny_suite):
     assert td.batch_size == torch.Size([2, 10])
     assert td["next", "truncated"][:, -1].all()
     env.close()
+
+
+def test_rgbd_has_every_camera():
+    env = ManiSkillEnv("PegInsertionSide-v1", obs_mode="rgbd", control_mode="pd_ee_delta_pose",
+                       max_episode_steps=5)
+    check_env_specs(env)
+    td = env.rollout(2)
+    cams = set(td["observation", "sensor_data"].keys())
+    assert cams == {"base_camera", "hand_camera"}  # panda_wristcam: a fixed and a wrist view
+    rgb = td["observation", "sensor_data", "base_camera", "rgb"]
+    assert rgb.dtype == torch.uint8 and rgb.shape[-1] == 3 and rgb.float().std() > 1
+    env.close()

@@ -7,8 +7,15 @@ import pytest
 from topic_rl.envs.solutions import SOLUTIONS
 
 # Episode limits comfortably above each demo's length (the registered defaults are too short
-# for PokeCube-v1 and RollBall-v1; DrawTriangle-v1 cannot run past 300 steps).
-MAX_EPISODE_STEPS = {"PokeCube-v1": 250, "RollBall-v1": 350, "DrawTriangle-v1": 300}
+# for PokeCube-v1 and RollBall-v1; DrawTriangle-v1 cannot run past 300 steps, DrawSVG-v1 not
+# past 500).
+MAX_EPISODE_STEPS = {
+    "PokeCube-v1": 250,
+    "RollBall-v1": 350,
+    "DrawTriangle-v1": 300,
+    "DrawSVG-v1": 500,
+    "UnstackCube-v1": 200,
+}
 SEEDS = (0, 1)
 
 

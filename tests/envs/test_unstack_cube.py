@@ -30,6 +30,14 @@ def test_builds_and_steps(obs_mode: str, control_mode: str) -> None:
     try:
         obs, info = env.reset(seed=0)
         assert not bool(info["success"].item())
+        base = env.unwrapped
+        # at reset cube A sits on cube B and the goal lies off the stack
+        assert torch.allclose(base.cubeA.pose.p[:, :2], base.cubeB.pose.p[:, :2], atol=0.01)
+        assert float(base.cubeA.pose.p[0, 2]) > 0.05
+        gap = torch.linalg.norm(base.goal_pos[:, :2] - base.cubeB.pose.p[:, :2], dim=1)
+        assert 0.06 <= float(gap.item()) <= 0.21
+        # random absolute joint targets can swing the arm into the stack: seed them
+        env.action_space.seed(0)
         if obs_mode == "state":
             assert obs.ndim == 2 and obs.shape[0] == 1 and torch.isfinite(obs).all()
         else:
@@ -39,12 +47,6 @@ def test_builds_and_steps(obs_mode: str, control_mode: str) -> None:
             obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
             assert torch.isfinite(reward).all()
             assert 0.0 <= float(reward.item()) <= 1.0
-        base = env.unwrapped
-        # cube A sits on cube B, the goal is off the stack
-        assert torch.allclose(base.cubeA.pose.p[:, :2], base.cubeB.pose.p[:, :2], atol=0.01)
-        assert float(base.cubeA.pose.p[0, 2]) > 0.05
-        gap = torch.linalg.norm(base.goal_pos[:, :2] - base.cubeB.pose.p[:, :2], dim=1)
-        assert 0.06 <= float(gap.item()) <= 0.21
     finally:
         env.close()
 

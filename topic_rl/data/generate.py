@@ -8,7 +8,7 @@ For every task of a suite, in parallel over tasks (one process per core):
 2. convert them with ManiSkill's ``replay_trajectory`` to the suite's observation mode and
    controller, keeping only the replays that still succeed;
 3. store the first ``num_demos`` converted demos as one memory-mapped TensorDict per task in
-   the cache (:mod:`topic_rl.data.store`), keyed by :meth:`TaskSpec.demo_key`.
+   the cache (:mod:`topic_rl.data.store`), keyed by :func:`demo_key`.
 
 Work proceeds in chunks of consecutive seeds; each finished chunk is stored atomically, so a
 killed run resumes at the first unfinished chunk and produces the same demos.
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import io
 import json
 import multiprocessing as mp
@@ -42,8 +43,11 @@ from topic_rl.data.store import (
     read_manifest,
     save_demos,
 )
+from topic_rl.data.version import DEMO_FORMAT_VERSION
 
 CHUNK_SEEDS = 20
+# chunks that planned demos yet converted none, after which generation stops for a task
+DEAD_CONVERSION_CHUNKS = 3
 
 
 class DemoGenerationError(RuntimeError):
@@ -73,9 +77,37 @@ class TaskReport:
         return self.converted / max(self.planner_successes, 1)
 
 
+def demo_key(task) -> str:
+    """Cache key of a task's demos: changes whenever anything they depend on changes.
+
+    That is the task's env, robot, obs mode, controller, demo count and seeds, the ManiSkill
+    version, the demo format, and the source of the task's planner solution.
+    """
+    import importlib.metadata as md
+    import inspect
+
+    solve = solutions().get(task.env_id)
+    source = Path(inspect.getsourcefile(solve)).read_bytes() if solve is not None else b""
+    payload = {
+        "env_id": task.env_id,
+        "robot_uids": task.robot_uids,
+        "obs_mode": task.obs_mode,
+        "control_mode": task.control_mode,
+        "num_demos": task.num_demos,
+        "demo_seed": task.demo_seed,
+        "demo_seed_budget": task.demo_seed_budget,
+        "max_episode_steps": task.max_episode_steps,
+        "mani_skill": md.version("mani-skill"),
+        "format": DEMO_FORMAT_VERSION,
+        "solution": hashlib.sha256(source).hexdigest(),
+    }
+    digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
+    return f"{task.name}-{digest}"
+
+
 def demo_entry(task, root: Path | None = None) -> Path:
     """Cache folder of a task's demos."""
-    return (root or cache_root()) / "demos" / task.demo_key()
+    return (root or cache_root()) / "demos" / demo_key(task)
 
 
 def solutions() -> dict:
@@ -153,8 +185,12 @@ def _chunk_td(task, converted_h5: Path) -> TensorDict | None:
     return torch.cat(parts)
 
 
-def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: int = CHUNK_SEEDS) -> TaskReport:
-    """Make (or find in the cache) the demos of one task; resumable at chunk granularity."""
+def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: int | None = None) -> TaskReport:
+    """Make (or find in the cache) the demos of one task; resumable at chunk granularity.
+
+    ``chunk_seeds`` (default ``min(20, num_demos)``) is fixed by the task, so a resumed run
+    cuts the same chunks as the first one.
+    """
     import topic_rl.envs  # noqa: F401  (Vulkan, task registration)
     import topic_rl.envs.tasks  # noqa: F401
 
@@ -165,10 +201,11 @@ def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: in
         return TaskReport(**{**manifest["report"], "cached": True})
 
     t0 = time.time()
-    report = TaskReport(task=task.name, key=task.demo_key())
-    work = root / "work" / task.demo_key()
+    report = TaskReport(task=task.name, key=demo_key(task))
+    work = root / "work" / report.key
     work.mkdir(parents=True, exist_ok=True)
     seeds = task.demo_seeds
+    chunk_seeds = chunk_seeds or max(1, min(CHUNK_SEEDS, task.num_demos))
     chunks: list[Path] = []
     for c, start in enumerate(range(seeds.start, seeds.stop, chunk_seeds)):
         if report.kept >= task.num_demos:
@@ -196,6 +233,12 @@ def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: in
         report.converted += done["converted"]
         if done["converted"]:
             chunks.append(chunk)
+        if report.converted == 0 and report.planner_successes and c + 1 >= DEAD_CONVERSION_CHUNKS:
+            raise DemoGenerationError(
+                f"{task.name}: {report.planner_successes} planner demos, none of which replays "
+                f"to success under {task.control_mode}; use a controller the planner's motion "
+                "converts to (e.g. pd_joint_pos) or another solution for this task"
+            )
         before = report.kept
         report.kept = min(report.converted, task.num_demos)
         if progress is not None and report.kept > before:
@@ -225,7 +268,6 @@ def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: in
 
 
 def _worker(task, root, progress) -> TaskReport:
-    os.environ.setdefault("TQDM_DISABLE", "1")  # ManiSkill's own bars would interleave
     torch.set_num_threads(1)
     return generate_task(task, root, progress)
 
@@ -246,11 +288,14 @@ def generate_suite(suite, root: Path | None = None, workers: int = 2, tasks=None
             pending.append(t)
     total = sum(t.num_demos for t in pending)
     errors = []
+    # children inherit it: ManiSkill's own bars would interleave with ours
+    os.environ.setdefault("TQDM_DISABLE", "1")
     if pending:
         ctx = mp.get_context("spawn")
         with ctx.Manager() as manager:
             queue = manager.Queue()
-            bar = tqdm(total=total, desc=f"demos {suite.name}", unit="demo", dynamic_ncols=True)
+            bar = tqdm(total=total, desc=f"demos {suite.name}", unit="demo", dynamic_ncols=True,
+                       disable=False)
             with ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx) as pool:
                 futures = {pool.submit(_worker, t, root, queue): t for t in pending}
                 remaining = set(futures)

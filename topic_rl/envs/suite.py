@@ -16,8 +16,6 @@ Example:
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -92,26 +90,6 @@ class TaskSpec:
     def env_kwargs(self) -> dict:
         """Extra ``gym.make`` keyword arguments of this task (e.g. its robot)."""
         return {"robot_uids": self.robot_uids} if self.robot_uids else {}
-
-    def demo_key(self, obs_mode: str | None = None, control_mode: str | None = None) -> str:
-        """Cache key of this task's demos: any change to what they depend on changes it."""
-        import importlib.metadata as md
-
-        from topic_rl.data.version import DEMO_FORMAT_VERSION
-
-        payload = {
-            "env_id": self.env_id,
-            "robot_uids": self.robot_uids,
-            "obs_mode": obs_mode or self.obs_mode,
-            "control_mode": control_mode or self.control_mode,
-            "num_demos": self.num_demos,
-            "demo_seed": self.demo_seed,
-            "demo_seed_budget": self.demo_seed_budget,
-            "mani_skill": md.version("mani-skill"),
-            "format": DEMO_FORMAT_VERSION,
-        }
-        digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
-        return f"{self.name}-{digest}"
 
 
 @dataclass(frozen=True)

@@ -26,12 +26,15 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from topic_rl.envs.solutions import draw_triangle, poke_cube, roll_ball
+from topic_rl.envs.solutions import draw_svg, draw_triangle, poke_cube, roll_ball
+from topic_rl.envs.tasks import unstack_cube_solution
 
 SOLUTIONS: dict[str, Callable[..., Any]] = {
     "PokeCube-v1": poke_cube.solve,
     "RollBall-v1": roll_ball.solve,
     "DrawTriangle-v1": draw_triangle.solve,
+    "DrawSVG-v1": draw_svg.solve,
+    "UnstackCube-v1": unstack_cube_solution.solve,  # our own task (topic_rl.envs.tasks)
 }
 """Env id -> ``solve(env, seed=None, debug=False, vis=False)``."""
 

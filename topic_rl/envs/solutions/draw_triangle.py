@@ -15,7 +15,9 @@ small subclass of ``BaseMotionPlanningSolver`` passes the arguments correctly; i
 base class' gripper-less ``follow_path`` (the stick has a 7-D ``pd_joint_pos`` action).
 
 The task places one dot per control step and has ``MAX_DOTS = 300`` dots, so an episode can
-never run past 300 steps (stepping further raises ``IndexError``); this plan takes 145-180.
+never run past 300 steps (stepping further raises ``IndexError``); this plan takes 140-185.
+Like every module of this package, importing it imports ``topic_rl.envs`` first, which
+configures Vulkan for sapien.
 """
 
 from __future__ import annotations

@@ -55,7 +55,7 @@ def _obs_spec(obs: Any, batch: torch.Size, device) -> Any:
 
 def _to_td(obs: Any, batch_size: torch.Size, batched: bool) -> Any:
     if isinstance(obs, Mapping):
-        return TensorDict(
+        return TensorDict._new_unsafe(
             {k: _to_td(v, batch_size, batched) for k, v in obs.items()}, batch_size=batch_size
         )
     return obs if batched else obs[0]
@@ -160,20 +160,20 @@ class ManiSkillEnv(EnvBase):
             dtype=torch.float32,
             device=device,
         )
+        flag = Categorical(2, shape=batch_size + (1,), dtype=torch.bool, device=device)
         self.observation_spec = Composite(
             observation=_obs_spec(obs, batch_size, device),
             instruction=Categorical(num_instructions, shape=batch_size, dtype=torch.int64, device=device),
+            # the task's success at this step (ManiSkill's info["success"]); not a done flag
+            success=flag.clone(),
             shape=batch_size,
             device=device,
         )
-        flag = Categorical(2, shape=batch_size + (1,), dtype=torch.bool, device=device)
         self.reward_spec = Unbounded(shape=batch_size + (1,), dtype=torch.float32, device=device)
         self.done_spec = Composite(
             done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(),
             shape=batch_size, device=device,
         )
-        # success is reported with the done flags: it is a per-step outcome of the task
-        self.full_done_spec["success"] = flag.clone()
 
     # ----------------------------------------------------------------------------- helpers
     @property
@@ -198,7 +198,8 @@ class ManiSkillEnv(EnvBase):
         }
 
     def _pack(self, obs: Any, extra: dict) -> TensorDictBase:
-        return TensorDict(
+        # every value is already on self.device with the env's batch shape: skip the checks
+        return TensorDict._new_unsafe(
             {"observation": _to_td(obs, self.batch_size, self._batched),
              "instruction": self._instruction, **extra},
             batch_size=self.batch_size,

@@ -6,7 +6,8 @@ For every task of a suite, in parallel over tasks (one process per core):
    :mod:`topic_rl.envs.solutions`) on the task's demo seeds in order, recording only successful
    plans (``pd_joint_pos`` actions and env states, as ManiSkill's planner tool does);
 2. convert them with ManiSkill's ``replay_trajectory`` to the suite's observation mode and
-   controller, keeping only the replays that still succeed;
+   controller, keeping only the replays that still succeed (with two corrections to the
+   replay tool, :mod:`topic_rl.data.maniskill_fixes`);
 3. store the first ``num_demos`` converted demos as one memory-mapped TensorDict per task in
    the cache (:mod:`topic_rl.data.store`), keyed by :func:`demo_key`.
 
@@ -160,15 +161,53 @@ def _convert_chunk(task, plan_h5: Path) -> Path:
     """ManiSkill's replay tool: pd_joint_pos plans -> the suite's obs mode and controller."""
     from mani_skill.trajectory import replay_trajectory as rt
 
+    from topic_rl.data.maniskill_fixes import patched_replay
+
     target = None if task.control_mode == "pd_joint_pos" else task.control_mode
     args = rt.Args(traj_path=str(plan_h5), obs_mode=task.obs_mode, target_control_mode=target,
                    save_traj=True, record_rewards=True, sim_backend="physx_cpu", num_envs=1)
-    with contextlib.redirect_stdout(io.StringIO()):
+    with contextlib.redirect_stdout(io.StringIO()), patched_replay():
         rt.main(args)
     out = plan_h5.with_name(f"plan.{task.obs_mode}.{task.control_mode}.physx_cpu.h5")
     if not out.is_file():
         raise DemoGenerationError(f"{task.name}: replay_trajectory wrote no {out}")
     return out
+
+
+def _initial_states(h5_path: Path) -> dict[int, dict]:
+    """First recorded env state of each episode, by episode seed."""
+    import h5py
+    import numpy as np
+
+    episodes = json.loads(h5_path.with_suffix(".json").read_text())["episodes"]
+    out = {}
+    with h5py.File(h5_path, "r") as f:
+        for ep in episodes:
+            states = {}
+            f[f"traj_{ep['episode_id']}/env_states"].visititems(
+                lambda name, obj, states=states: states.__setitem__(name, np.asarray(obj[0]))
+                if hasattr(obj, "shape") else None)
+            out[int(ep["episode_seed"])] = states
+    return out
+
+
+def verify_replay_starts(plan_h5: Path, converted_h5: Path) -> None:
+    """Every converted demo starts where the planner demo of its seed started.
+
+    Catches a replay recorder that saved another episode's steps in front of a demo (see
+    :mod:`topic_rl.data.maniskill_fixes`), which nothing else in the files reveals.
+    """
+    import numpy as np
+
+    plans, converted = _initial_states(plan_h5), _initial_states(converted_h5)
+    for seed, states in converted.items():
+        ref = plans.get(seed)
+        if ref is None or ref.keys() != states.keys() or not all(
+                np.allclose(ref[k], states[k], atol=1e-5) for k in ref):
+            raise DemoGenerationError(
+                f"{converted_h5}: the converted demo of seed {seed} does not start from that "
+                "seed's initial state (the replay tool mixed episodes); not storing it"
+            )
 
 
 def _chunk_td(task, converted_h5: Path) -> TensorDict | None:
@@ -218,7 +257,11 @@ def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: in
             shutil.rmtree(scratch, ignore_errors=True)
             scratch.mkdir()
             plan_h5, n_plan = _plan_chunk(task, chunk_seeds_range, scratch)
-            td = _chunk_td(task, _convert_chunk(task, plan_h5)) if plan_h5 else None
+            td = None
+            if plan_h5:
+                converted_h5 = _convert_chunk(task, plan_h5)
+                verify_replay_starts(plan_h5, converted_h5)
+                td = _chunk_td(task, converted_h5)
             n_conv = 0 if td is None else int(td["seed"].unique().numel())
             if td is None:  # an empty chunk still records that its seeds were tried
                 td = TensorDict({"episode": torch.zeros(0, dtype=torch.int64)}, batch_size=[0])

@@ -77,8 +77,8 @@ def read_maniskill_trajectories(path: str | Path) -> list[tuple[dict, TensorDict
                         "with ManiSkill's replay_trajectory first (-o <obs_mode> --save-traj)"
                     )
                 obs = _as_td(_read_group(g["obs"]), t + 1)
-                if obs.batch_size[0] != t + 1:
-                    raise DemoCacheError(f"{path}: {name} has {obs.batch_size[0]} observations for {t} actions; {_HINT}")
+                if obs.shape[0] != t + 1:
+                    raise DemoCacheError(f"{path}: {name} has {obs.shape[0]} observations for {t} actions; {_HINT}")
                 terminated, truncated = _flag(g, "terminated", t), _flag(g, "truncated", t)
                 reward = (torch.from_numpy(np.asarray(g["rewards"][()])).float().reshape(t, 1)
                           if "rewards" in g else torch.zeros(t, 1))

@@ -7,7 +7,7 @@ closed and yawed so that the flat side faces of the two fingertips face the goal
 the height of its centre, and a short, fast straight-line (screw) stroke along ``d`` hits the
 ball through its centre, which sends it along ``d`` (heading error about 1 degree). The ball
 then rolls at an almost constant speed (its only loss is a small angular damping), so the arm
-holds still and the demo ends on the first step in which the ball is inside the goal region.
+holds still while it rolls into the goal (see below for where the demo ends).
 
 The strike start is close to the robot base (0.25-0.42 m), where a straight-line approach
 from the rest pose often runs into joint limits. The whole approach (hover above the start,
@@ -18,9 +18,23 @@ and a few hover heights, using straight-line motions only; and as a last resort 
 to the hover pose with the ball as an obstacle (the planner otherwise ignores the ball and a
 sampled path can sweep through it).
 
-RollBall-v1's success is momentary: the ball rolls on through the goal and off the table, so
-the demo ends (and must be cut) at the first successful step. Like every module of this
-package, importing it imports ``topic_rl.envs`` first, which configures Vulkan for sapien.
+RollBall-v1's success is momentary: the ball rolls on through the goal and off the table. The
+demo therefore does not end on the first successful step but holds the arm still until the
+ball is as close to the goal centre as it will get (the next step would take it further
+away), still inside the goal. A replay whose ball runs a little faster or slower than the
+planner's (e.g. after conversion to another controller) is then still in the goal at the
+demo's last step, where the replay is judged; ending on the first successful step, a
+slightly slower replayed ball had not yet arrived.
+
+Control-mode conversion: ManiSkill 3.0.1's pd_joint_pos -> pd_ee_delta_pose converter
+(``mani_skill.trajectory.utils.actions.conversion.from_pd_joint_pos_to_ee``) computes the
+delta pose in the world frame, but ``pd_ee_delta_pose`` applies it in the robot base frame.
+RollBall-v1's robot base is yawed by -90 degrees, so every horizontal correction is turned
+by 90 degrees and the tracking diverges (no demo of any strategy that moves the hand
+horizontally survives it). With the delta expressed in the base frame the conversion tracks
+these demos to within 1 mm, and 16 of seeds 0..19 still succeed when replayed. Like every
+module of this package, importing it imports ``topic_rl.envs`` first, which configures
+Vulkan for sapien.
 """
 
 from __future__ import annotations
@@ -52,7 +66,7 @@ STRIKE_VEL_LIMIT = 2.0
 STRIKE_ACC_LIMIT = 15.0
 """Joint acceleration limit (rad/s^2) used to time-parameterise the stroke."""
 MAX_ROLL_STEPS = 150
-"""Steps to wait for the ball to reach the goal after the stroke."""
+"""Steps to wait for the ball to reach the goal centre after the stroke."""
 
 Plan = dict[str, Any]
 
@@ -171,20 +185,27 @@ def _plan_approach_and_stroke(planner: PandaArmMotionPlanningSolver) -> list[Pla
 
 
 def _wait_for_goal(planner: PandaArmMotionPlanningSolver, max_steps: int) -> Any:
-    """Hold the arm still until ``info["success"]``; return the last step tuple."""
+    """Hold the arm still until the ball is in the goal region and as close to its centre as
+    it will get (the next step would take it further away); return the last step tuple."""
+    base_env: BaseEnv = planner.base_env
     qpos = planner.robot.get_qpos()[0, : len(planner.planner.joint_vel_limits)].cpu().numpy()
     if planner.control_mode == "pd_joint_pos":
         action = np.hstack([qpos, planner.gripper_state])
     else:  # pd_joint_pos_vel
         action = np.hstack([qpos, qpos * 0, planner.gripper_state])
+    goal = base_env.goal_region.pose.sp.p[:2]
+    dt = base_env.control_timestep
     res = None
     for _ in range(max_steps):
         res = planner.env.step(action)
         planner.elapsed_steps += 1
         if planner.vis:
-            planner.base_env.render_human()
+            base_env.render_human()
         if bool(res[-1]["success"].item()):
-            break
+            ball = base_env.ball.pose.sp.p[:2]
+            vel = base_env.ball.linear_velocity.cpu().numpy()[0, :2]
+            if np.linalg.norm(ball + vel * dt - goal) >= np.linalg.norm(ball - goal):
+                break
     return res
 
 
@@ -208,8 +229,7 @@ def solve(env: Any, seed: int | None = None, debug: bool = False, vis: bool = Fa
     planner.close_gripper()
     planner.render_wait()
     for plan in plans:  # the last one is the stroke
-        res = planner.follow_path(plan)
-    if not bool(res[-1]["success"].item()):
-        res = _wait_for_goal(planner, MAX_ROLL_STEPS)
+        planner.follow_path(plan)
+    res = _wait_for_goal(planner, MAX_ROLL_STEPS)
     planner.close()
     return res

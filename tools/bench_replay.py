@@ -56,7 +56,8 @@ def main() -> None:
             print(f"no cached demos ({err}); using synthetic demos")
     if buffers is None:
         buffers = SessionReplayBuffers(horizon=args.horizon, seed=0)
-        buffers.add_session(0, synthetic_demos(3, 100, 100))
+        demos = synthetic_demos(3, 100, 100)
+        buffers.add_session(0, demos, {name: i for i, name in enumerate(demos)})
     for _ in range(10):
         buffers.sample(0, args.batch)
     t0 = time.perf_counter()

@@ -1,6 +1,6 @@
-"""Print a suite's FSAIL sessions as the replay buffers see them (tasks, demos, transitions).
+"""Print a suite's FSAIL sessions, for each shot count, as the replay buffers see them.
 
-    python tools/session_summary.py --suite envs/mini.yaml [--shots 1]
+    python tools/session_summary.py --suite envs/mini.yaml [--horizon 8]
 """
 
 from __future__ import annotations

@@ -10,23 +10,46 @@ TORCH_VERSION=${TOPIC_RL_TORCH_VERSION:-2.13.0}
 stamp="$VENV/.topic_rl_setup"
 want=$(cat pyproject.toml tools/setup.sh tools/setup_vulkan.sh | sha256sum | cut -c1-16)
 
-if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x "$VENV/bin/python" ]; then
+vulkan_ok() {  # what setup_vulkan.sh settled on is still in place
+  case "$(cat .vendor/vulkan/mode 2>/dev/null)" in
+    system) return 0 ;;
+    lavapipe) [ -f .vendor/vulkan/icd.json ] ;;
+    *) return 1 ;;
+  esac
+}
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x "$VENV/bin/python" ] && vulkan_ok; then
   echo "setup: up to date ($VENV)"
   exit 0
 fi
 
-[ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+if [ ! -x "$VENV/bin/python" ]; then
+  if ! "$PY" -m venv "$VENV" 2>/dev/null; then
+    # Debian/Ubuntu ship venv separately
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+      ver=$("$PY" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
+      apt-get install -y -q "python$ver-venv" || apt-get install -y -q python3-venv
+      rm -rf "$VENV"; "$PY" -m venv "$VENV"
+    else
+      echo "setup: '$PY -m venv' failed; install your Python's venv package (e.g. python3-venv)" >&2
+      exit 1
+    fi
+  fi
+fi
 pip() { "$VENV/bin/python" -m pip --disable-pip-version-check "$@"; }
 
-# 1. torch first. Where no NVIDIA driver answers, a CPU build: set TOPIC_RL_TORCH_INDEX to a
-#    CPU wheel index if your pip would otherwise resolve a CUDA build.
+# 1. torch first. These machines carry a CPU build of torch $TORCH_VERSION that pip takes; on
+#    a machine without a GPU whose pip would resolve a CUDA build, set TOPIC_RL_TORCH_INDEX
+#    to a CPU wheel index (PyTorch publishes one).
+if ! command -v nvidia-smi >/dev/null && [ -z "${TOPIC_RL_TORCH_INDEX:-}" ]; then
+  echo "setup: no GPU found; installing torch==$TORCH_VERSION (set TOPIC_RL_TORCH_INDEX to a CPU wheel index if pip picks a CUDA build)"
+fi
 if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
   extra=()
   if [ -n "${TOPIC_RL_TORCH_INDEX:-}" ]; then extra=(--index-url "$TOPIC_RL_TORCH_INDEX"); fi
   pip install "torch==$TORCH_VERSION" "${extra[@]}"
 fi
-# 2. Hold the installed torch so no later resolution replaces it.
-installed_torch=$("$VENV/bin/python" -c "import torch; print(torch.__version__.split('+')[0])")
+# 2. Hold the installed torch (with its local label, e.g. +cpu) so nothing replaces it.
+installed_torch=$("$VENV/bin/python" -c "import torch; print(torch.__version__)")
 mkdir -p "$VENV/etc"
 echo "torch==$installed_torch" > "$VENV/etc/topic_rl_constraints.txt"
 # 3. The package and its pinned stack (pyproject.toml), with the dev tools.

@@ -14,12 +14,16 @@ probe() {
   "$PYBIN" -c "from topic_rl.envs.vulkan import check_device; raise SystemExit(check_device())"
 }
 
+mkdir -p "$DEST"
 if [ -f "$DEST/icd.json" ] && probe >/dev/null 2>&1; then
+  echo lavapipe > "$DEST/mode"
   echo "vulkan: project lavapipe in $DEST works"; exit 0
 fi
 if TOPIC_RL_VULKAN_DIR=/nonexistent probe >/dev/null 2>&1; then
+  echo system > "$DEST/mode"
   echo "vulkan: a working device exists already; nothing to do"; exit 0
 fi
+rm -f "$DEST/mode"
 
 command -v apt-get >/dev/null || { echo "vulkan: no working Vulkan device and no apt-get; install a Vulkan driver (Mesa >= 24 lavapipe or a GPU driver)" >&2; exit 1; }
 . /etc/os-release
@@ -32,7 +36,10 @@ if [ -z "$uri" ]; then
   uri=$(awk -v s="$codename" '$1=="deb" && $3==s {print $2; exit}' /etc/apt/sources.list /etc/apt/sources.list.d/*.list 2>/dev/null || true)
 fi
 [ -n "$uri" ] || { echo "vulkan: found no apt source for suite $codename in /etc/apt; add one or install a Vulkan driver" >&2; exit 1; }
-keyring=/usr/share/keyrings/debian-archive-keyring.gpg
+# the keyring that source is signed with, also from the machine's own configuration
+keyring=$(awk -v u="$uri" '/^URIs:/ {m=($2==u)} m && /^Signed-By:/ {print $2; exit}' \
+  /etc/apt/sources.list.d/*.sources 2>/dev/null || true)
+[ -n "$keyring" ] || keyring=/usr/share/keyrings/debian-archive-keyring.gpg
 
 work="$DEST/.apt"
 rm -rf "$work" "$DEST/root.partial"
@@ -71,4 +78,5 @@ mv "$DEST/libdir.tmp" "$DEST/libdir"
 mv "$DEST/icd.json.tmp" "$DEST/icd.json"   # written last: its presence means complete
 rm -rf "$work"
 probe || { echo "vulkan: SAPIEN still finds no device with $DEST/icd.json" >&2; exit 1; }
+echo lavapipe > "$DEST/mode"
 echo "vulkan: lavapipe provisioned in $DEST"

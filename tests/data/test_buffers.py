@@ -35,6 +35,7 @@ def test_balanced_sampling_and_lock():
     buffers = SessionReplayBuffers(horizon=4, seed=0)
     buffers.add_session(0, {"a": _demo([10, 10]), "b": _demo([3])}, {"a": 5, "b": 9})
     buffers.add_session(1, {"c": _demo([4])}, {"c": 11})
+    held = buffers.partition(0).task_buffer("a")  # a reference kept past the lock
     batch = buffers.sample(0, 64)
     assert batch.batch_size == torch.Size([2, 32])
     assert (batch["instruction"][0] == 5).all() and (batch["instruction"][1] == 9).all()
@@ -47,17 +48,28 @@ def test_balanced_sampling_and_lock():
         buffers.partition(0).task_buffer("a")
     with pytest.raises(PartitionLockedError):
         len(buffers.partition(0))
+    with pytest.raises(PartitionLockedError, match="task 'a' of session 0"):
+        held.sample(4)
     assert buffers.sample(1, 8).batch_size == torch.Size([1, 8])
 
 
 def test_sampling_is_reproducible():
     def draw(seed):
         b = SessionReplayBuffers(horizon=2, seed=seed)
-        b.add_session(0, {"a": _demo([50])})
+        b.add_session(0, {"a": _demo([50])}, {"a": 0})
         return b.sample(0, 16)["action"]
 
     assert torch.equal(draw(3), draw(3))
     assert not torch.equal(draw(3), draw(4))
+
+
+def test_instruction_index_required_and_batch_at_least_tasks():
+    buffers = SessionReplayBuffers(horizon=2)
+    with pytest.raises(KeyError, match=r"no instruction index for task\(s\) \['b'\]"):
+        buffers.add_session(0, {"a": _demo([5]), "b": _demo([5])}, {"a": 0})
+    buffers.add_session(0, {"a": _demo([5]), "b": _demo([5])}, {"a": 0, "b": 1})
+    with pytest.raises(ValueError, match="smaller than the session's 2 tasks"):
+        buffers.sample(0, 1)
 
 
 def test_draw_shots():

@@ -16,9 +16,14 @@ def test_generation_end_to_end(demo_cache, tiny_suite):
         assert manifest["num_episodes"] == task.num_demos == 2
         assert manifest["report"]["kept"] == 2
         assert td["action"].shape[-1] == 7  # pd_ee_delta_pose
-        # every stored episode ends in success (only successful demos are kept)
+        # every stored episode ends in success (only successful demos are kept), and the
+        # done flags mark exactly the last step of each episode
         last = torch.cat([td["step"][1:] == 0, torch.tensor([True])])
         assert td["next", "success"][last].all()
+        assert torch.equal(td["next", "done"].squeeze(-1), last)
+        assert torch.equal(td["next", "terminated"].squeeze(-1), last)
+        assert not td["next", "truncated"].any()
+        assert (td["step"][last] + 1 <= task.max_episode_steps).all()
         assert td["episode"].unique().tolist() == [0, 1]
 
 
@@ -63,6 +68,12 @@ def test_resume_after_interrupted_generation(tmp_path, tiny_suite, monkeypatch):
     monkeypatch.setattr(gen, "_plan_chunk", crashing_plan)
     with pytest.raises(KeyboardInterrupt):
         generate_task(task, tmp_path, chunk_seeds=1)
+    work = tmp_path / "work" / gen.demo_key(task)
+    assert (work / "seeds_0000000_0000001" / "topic_rl_demos.json").is_file()
+    # as if killed while writing the second chunk: data on disk, no manifest yet
+    half = work / "seeds_0000001_0000002.partial"
+    shutil.copytree(work / "seeds_0000000_0000001", half)
+    (half / "topic_rl_demos.json").unlink()
     entry = demo_entry(task, tmp_path)
     assert read_manifest(entry) is None  # nothing complete to read back
     with pytest.raises(Exception, match="no complete demo entry"):
@@ -85,7 +96,7 @@ def test_seed_budget_exhausted(tmp_path, tiny_suite, monkeypatch):
     from dataclasses import replace
 
     task = replace(tiny_suite.task("PushCube"), num_demos=3, demo_seed_budget=3)
-    monkeypatch.setattr(gen, "_plan_chunk", lambda t, seeds, out: (None, 0))
+    monkeypatch.setattr(gen, "_plan_chunk", lambda t, seeds, out: (None, 0, []))
     with pytest.raises(gen.DemoGenerationError, match="raise demo_seed_budget"):
         generate_task(task, tmp_path, chunk_seeds=2)
 
@@ -94,7 +105,8 @@ def test_cli_reports(demo_cache, tiny_suite_path, capsys):
     rc = gen.main(["--suite", str(tiny_suite_path), "--cache", str(demo_cache)])
     out = capsys.readouterr().out
     assert rc == 0
-    assert "| PushCube | 2 |" in out and "cached" in out
+    row = next(line for line in out.splitlines() if line.startswith("| PushCube |"))
+    assert row.startswith("| PushCube | 2 |") and row.endswith("| True |")  # reused
 
 
 def test_cli_bad_suite(tmp_path, capsys):

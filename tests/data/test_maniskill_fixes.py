@@ -11,7 +11,7 @@ from topic_rl.data.h5 import read_maniskill_trajectories
 
 
 def _plan(tiny_suite, env_id_task, seeds, out_dir):
-    plan_h5, n = gen._plan_chunk(tiny_suite.task(env_id_task), seeds, out_dir)
+    plan_h5, n, _ = gen._plan_chunk(tiny_suite.task(env_id_task), seeds, out_dir)
     assert n == len(seeds)
     return plan_h5
 
@@ -52,7 +52,7 @@ def test_base_frame_conversion_on_a_rotated_robot(tmp_path, tiny_suite):
 
     task = replace(tiny_suite.task("PushCube"), name="RollBall", env_id="RollBall-v1",
                    max_episode_steps=300)
-    plan_h5, n = gen._plan_chunk(task, range(2), tmp_path)
+    plan_h5, n, _ = gen._plan_chunk(task, range(2), tmp_path)
     assert n == 2
     shipped = read_maniskill_trajectories(_replay(plan_h5, "pd_ee_delta_pose", fixed=False))
     fixed = read_maniskill_trajectories(_replay(plan_h5, "pd_ee_delta_pose", fixed=True))

@@ -64,15 +64,35 @@ def test_unknown_task():
         ManiSkillEnv("NoSuchTask-v1")
 
 
+def test_reset_seeds_are_used_in_order():
+    ref = ManiSkillEnv("PickCube-v1", obs_mode="state", control_mode="pd_joint_pos")
+    first = [ref.reset(ref.reset().empty().set("episode_seed", torch.tensor(s)))["observation"]
+             for s in (7, 8)]
+    env = ManiSkillEnv("PickCube-v1", obs_mode="state", control_mode="pd_joint_pos",
+                       reset_seeds=[7, 8])
+    assert torch.equal(env.reset()["observation"], first[0])
+    assert torch.equal(env.reset()["observation"], first[1])
+    with pytest.raises(RuntimeError, match="reset_seeds exhausted after 2"):
+        env.reset()
+
+
 def test_parallel_env_runs_on_two_processes(tiny_suite):
     from topic_rl.envs import make_parallel_env
 
-    env = make_parallel_env(tiny_suite.task("PushCube"), tiny_suite, num_workers=2,
-                            max_episode_steps=10)
+    task = tiny_suite.task("PushCube")
+    env = make_parallel_env(task, tiny_suite, num_workers=2, max_episode_steps=10)
+    env.set_seed(0)  # each worker gets its own seed
     td = env.rollout(10)
     assert td.batch_size == torch.Size([2, 10])
     assert td["next", "truncated"][:, -1].all()
+    obs = td["observation", "extra", "goal_pos"][:, 0]
+    assert not torch.allclose(obs[0], obs[1])  # the two workers play different episodes
     env.close()
+    # fixed evaluation seeds reach the workers through their constructors
+    seeded = make_parallel_env(task, tiny_suite, num_workers=2, reset_seeds=[7, 7, 8, 9])
+    goal = seeded.reset()["observation", "extra", "goal_pos"]
+    assert torch.allclose(goal[0], goal[1])  # both workers reset with seed 7
+    seeded.close()
 
 
 def test_rgbd_has_every_camera():

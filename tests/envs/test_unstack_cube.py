@@ -11,7 +11,7 @@ import torch
 
 import topic_rl.envs  # noqa: F401  (Vulkan set-up before sapien loads)
 import topic_rl.envs.tasks  # noqa: F401  (registers UnstackCube-v1)
-from topic_rl.envs.tasks.unstack_cube_solution import solve
+from topic_rl.envs.solutions.unstack_cube import solve
 
 ENV_ID = "UnstackCube-v1"
 

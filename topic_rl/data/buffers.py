@@ -15,7 +15,8 @@
 Example:
     >>> from topic_rl.data.buffers import SessionReplayBuffers
     >>> buffers = SessionReplayBuffers(horizon=8)
-    >>> buffers.add_session(0, {"PushCube": push_td, "PickCube": pick_td})  # doctest: +SKIP
+    >>> buffers.add_session(0, {"PushCube": push_td, "PickCube": pick_td},
+    ...                     {"PushCube": 0, "PickCube": 4})  # doctest: +SKIP
     >>> batch = buffers.sample(0, 256)  # doctest: +SKIP
     >>> batch["action_chunk"].shape  # doctest: +SKIP
     torch.Size([2, 128, 8, 7])
@@ -26,7 +27,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from tensordict import LazyStackedTensorDict, TensorDictBase
+from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 
 from topic_rl.data.store import episode_bounds
@@ -59,16 +60,46 @@ def add_action_chunks(td: TensorDictBase, horizon: int, action_dim: int | None =
 
 
 class TaskReplayBuffer(TensorDictReplayBuffer):
-    """One task's demo transitions (with action chunks) in a TorchRL replay buffer."""
+    """One task's demo transitions (with action chunks) in a TorchRL replay buffer.
 
-    def __init__(self, demos: TensorDictBase, *, horizon: int, instruction: int = 0,
+    Observations stay where they are (memory-mapped demos are not read into memory); only
+    the action chunks, ``H`` times the actions, are built in memory.
+    """
+
+    def __init__(self, demos: TensorDictBase, *, horizon: int, instruction: int,
                  action_dim: int | None = None, name: str = "", generator=None):
-        td = demos.to_tensordict() if hasattr(demos, "to_tensordict") else demos.clone()
+        # a shallow copy: the new entries must not be written into the cached demos
+        td = TensorDict({k: demos.get(k) for k in demos.keys()}, batch_size=demos.batch_size)
         td = add_action_chunks(td, horizon, action_dim)
         td["instruction"] = torch.full(td.batch_size, instruction, dtype=torch.int64)
         super().__init__(storage=TensorStorage(td), sampler=RandomSampler(), generator=generator)
         self.name = name
         self.num_episodes = int(td["episode"].max()) + 1 if len(td) else 0
+        self._locked_in_session: int | None = None
+
+    def lock(self, session: int) -> None:
+        """Drop the data; every later read raises :class:`PartitionLockedError`."""
+        self.empty()
+        self._locked_in_session = session
+
+    def _check(self) -> None:
+        if self._locked_in_session is not None:
+            raise PartitionLockedError(
+                f"task {self.name!r} of session {self._locked_in_session}: its demos are no "
+                "longer accessible (FSAIL: data of an earlier session is gone)"
+            )
+
+    def sample(self, *args, **kwargs):
+        self._check()
+        return super().sample(*args, **kwargs)
+
+    def __getitem__(self, index):
+        self._check()
+        return super().__getitem__(index)
+
+    def __len__(self) -> int:
+        self._check()
+        return super().__len__()
 
 
 class SessionPartition:
@@ -103,15 +134,24 @@ class SessionPartition:
         return {k: b.num_episodes for k, b in self._check().items()}
 
     def sample(self, batch_size: int) -> LazyStackedTensorDict:
-        """A task-balanced batch ``[num_tasks, batch_size // num_tasks]``."""
+        """A task-balanced batch ``[num_tasks, batch_size // num_tasks]``.
+
+        Every task contributes the same number of samples, so a ``batch_size`` that is not a
+        multiple of the number of tasks is rounded down to one.
+        """
         tasks = self._check()
-        per_task = max(1, batch_size // len(tasks))
+        if batch_size < len(tasks):
+            raise ValueError(f"batch_size={batch_size} is smaller than the session's "
+                             f"{len(tasks)} tasks; use at least one sample per task")
+        per_task = batch_size // len(tasks)
         parts = [b.sample(per_task) for b in tasks.values()]
         for part in parts:
             part.pop("index", None)
         return LazyStackedTensorDict.lazy_stack(parts, dim=0)
 
     def lock(self) -> None:
+        for buffer in self._check().values():
+            buffer.lock(self.session)  # also stops reads through references held elsewhere
         self._tasks = None
 
 
@@ -133,13 +173,18 @@ class SessionReplayBuffers:
         self._partitions: dict[int, SessionPartition] = {}
 
     def add_session(self, session: int, demos: dict[str, TensorDictBase],
-                    instructions: dict[str, int] | None = None) -> SessionPartition:
-        """Make session ``session``'s partition from ``{task name: demo TensorDict}``."""
+                    instructions: dict[str, int]) -> SessionPartition:
+        """Make session ``session``'s partition from ``{task name: demo TensorDict}``.
+
+        ``instructions`` maps each task to its instruction index in the suite's table.
+        """
         if session in self._partitions:
             raise ValueError(f"session {session} already has a partition")
-        instructions = instructions or {}
+        missing = sorted(set(demos) - set(instructions))
+        if missing:
+            raise KeyError(f"session {session}: no instruction index for task(s) {missing}")
         tasks = {
-            name: TaskReplayBuffer(td, horizon=self.horizon, instruction=instructions.get(name, 0),
+            name: TaskReplayBuffer(td, horizon=self.horizon, instruction=instructions[name],
                                    action_dim=self.action_dim, name=name, generator=self._generator)
             for name, td in demos.items()
         }

@@ -78,17 +78,46 @@ class TaskReport:
         return self.converted / max(self.planner_successes, 1)
 
 
+def _source_files(task) -> list[Path]:
+    """Files of code whose behaviour the task's demos depend on (beyond ManiSkill's version)."""
+    import importlib.util
+    import inspect
+
+    import gymnasium as gym
+
+    import topic_rl.data.maniskill_fixes as fixes
+    import topic_rl.envs.solutions as ours
+
+    files = [Path(fixes.__file__)]
+    solve = solutions().get(task.env_id)
+    if solve is not None:
+        path = Path(inspect.getsourcefile(solve))
+        # one of ours: the whole package (solutions share planning helpers)
+        files += sorted(Path(ours.__file__).parent.glob("*.py")) if path.parent == Path(ours.__file__).parent else [path]
+    spec = gym.registry.get(task.env_id)
+    entry = getattr(spec, "entry_point", None)
+    if isinstance(entry, str) and entry.startswith("topic_rl."):
+        found = importlib.util.find_spec(entry.split(":")[0])
+        if found is not None and found.origin:
+            files.append(Path(found.origin))  # a task of ours: its env code
+    return files
+
+
 def demo_key(task) -> str:
     """Cache key of a task's demos: changes whenever anything they depend on changes.
 
-    That is the task's env, robot, obs mode, controller, demo count and seeds, the ManiSkill
-    version, the demo format, and the source of the task's planner solution.
+    That is the task's env, robot, obs mode, controller, episode limit, demo count and seeds,
+    the ManiSkill version, the demo format version, and the source of the code that makes the
+    demos: the planner solution (for ours, every solution module), our own task's env, and
+    the replay-tool corrections.
     """
     import importlib.metadata as md
-    import inspect
 
-    solve = solutions().get(task.env_id)
-    source = Path(inspect.getsourcefile(solve)).read_bytes() if solve is not None else b""
+    import topic_rl.envs.tasks  # noqa: F401  (registers our tasks, whose source is hashed)
+
+    code = hashlib.sha256()
+    for path in _source_files(task):
+        code.update(path.name.encode() + path.read_bytes())
     payload = {
         "env_id": task.env_id,
         "robot_uids": task.robot_uids,
@@ -100,7 +129,7 @@ def demo_key(task) -> str:
         "max_episode_steps": task.max_episode_steps,
         "mani_skill": md.version("mani-skill"),
         "format": DEMO_FORMAT_VERSION,
-        "solution": hashlib.sha256(source).hexdigest(),
+        "code": code.hexdigest(),
     }
     digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
     return f"{task.name}-{digest}"
@@ -120,8 +149,12 @@ def solutions() -> dict:
     return {**MP_SOLUTIONS, **SOLUTIONS}
 
 
-def _plan_chunk(task, seeds: range, out_dir: Path) -> tuple[Path | None, int]:
-    """Run the planner on ``seeds``; record successes to ``out_dir/plan.h5``."""
+def _plan_chunk(task, seeds: range, out_dir: Path) -> tuple[Path | None, int, list[str]]:
+    """Run the planner on ``seeds``; record successes to ``out_dir/plan.h5``.
+
+    Returns the file (``None`` when nothing succeeded), the successes, and the error of every
+    seed whose solution raised (a planning failure, or a bug in the solution).
+    """
     import gymnasium as gym
     from mani_skill.utils.wrappers.record import RecordEpisode
 
@@ -143,18 +176,19 @@ def _plan_chunk(task, seeds: range, out_dir: Path) -> tuple[Path | None, int]:
     env = RecordEpisode(env, output_dir=str(out_dir), trajectory_name="plan", save_video=False,
                         source_type="motionplanning", source_desc="topic_rl demo generation",
                         record_reward=False, save_on_reset=False)
-    successes = 0
+    successes, errors = 0, []
     for seed in seeds:
         try:
             with contextlib.redirect_stdout(io.StringIO()):
                 res = solve(env, seed=seed, debug=False, vis=False)
-        except Exception:  # noqa: BLE001 - a planning failure is a failed seed, as in ManiSkill
+        except Exception as err:  # noqa: BLE001 - a failed seed, as in ManiSkill's own tool
+            errors.append(f"seed {seed}: {type(err).__name__}: {err}")
             res = -1
         ok = res != -1 and bool(res[-1]["success"].item())
         env.flush_trajectory(save=ok)
         successes += ok
     env.close()
-    return (out_dir / "plan.h5" if successes else None), successes
+    return (out_dir / "plan.h5" if successes else None), successes, errors
 
 
 def _convert_chunk(task, plan_h5: Path) -> Path:
@@ -166,8 +200,14 @@ def _convert_chunk(task, plan_h5: Path) -> Path:
     target = None if task.control_mode == "pd_joint_pos" else task.control_mode
     args = rt.Args(traj_path=str(plan_h5), obs_mode=task.obs_mode, target_control_mode=target,
                    save_traj=True, record_rewards=True, sim_backend="physx_cpu", num_envs=1)
-    with contextlib.redirect_stdout(io.StringIO()), patched_replay():
-        rt.main(args)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), patched_replay():
+            rt.main(args)
+    except Exception as err:  # noqa: BLE001 - name the file and the task, keep the cause
+        raise DemoGenerationError(
+            f"{task.name}: ManiSkill's replay tool failed converting {plan_h5} to "
+            f"{task.obs_mode}/{task.control_mode}: {type(err).__name__}: {err}"
+        ) from err
     out = plan_h5.with_name(f"plan.{task.obs_mode}.{task.control_mode}.physx_cpu.h5")
     if not out.is_file():
         raise DemoGenerationError(f"{task.name}: replay_trajectory wrote no {out}")
@@ -210,18 +250,33 @@ def verify_replay_starts(plan_h5: Path, converted_h5: Path) -> None:
             )
 
 
+def _episode_flags(td: TensorDict) -> None:
+    """Done flags of one stored demo: it ends, by success, at its last step and nowhere else.
+
+    The replay tool's env runs under the task's registered time limit and ManiSkill marks
+    every successful step terminated, so its flags mark steps inside the demo.
+    """
+    last = torch.zeros(td.batch_size + (1,), dtype=torch.bool)
+    last[-1] = True
+    nxt = td.get("next")
+    nxt["done"], nxt["terminated"] = last, last.clone()
+    nxt["truncated"] = torch.zeros_like(last)
+
+
 def _chunk_td(task, converted_h5: Path) -> TensorDict | None:
+    """The chunk's usable demos: successful and within the task's episode limit."""
     from topic_rl.data.h5 import read_maniskill_trajectories
 
-    episodes = [(ep, td) for ep, td in read_maniskill_trajectories(converted_h5)
-                if ep.get("success", True)]
-    if not episodes:
-        return None
     parts = []
-    for ep, td in episodes:
+    for ep, td in read_maniskill_trajectories(converted_h5):
+        # a converted demo may take more steps than its plan; one the env's time limit would
+        # cut short cannot be imitated to success
+        if not ep.get("success", True) or len(td) > task.max_episode_steps:
+            continue
+        _episode_flags(td)
         td["seed"] = torch.full(td.batch_size, int(ep["episode_seed"]), dtype=torch.int64)
         parts.append(td)
-    return torch.cat(parts)
+    return torch.cat(parts) if parts else None
 
 
 def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: int | None = None) -> TaskReport:
@@ -235,9 +290,9 @@ def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: in
 
     root = root or cache_root()
     entry = demo_entry(task, root)
-    manifest = read_manifest(entry)
-    if manifest is not None:
-        return TaskReport(**{**manifest["report"], "cached": True})
+    cached = cached_report(entry)
+    if cached is not None:
+        return cached
 
     t0 = time.time()
     report = TaskReport(task=task.name, key=demo_key(task))
@@ -246,17 +301,26 @@ def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: in
     seeds = task.demo_seeds
     chunk_seeds = chunk_seeds or max(1, min(CHUNK_SEEDS, task.num_demos))
     chunks: list[Path] = []
+    planner_errors: list[str] = []
     for c, start in enumerate(range(seeds.start, seeds.stop, chunk_seeds)):
         if report.kept >= task.num_demos:
             break
         chunk_seeds_range = range(start, min(start + chunk_seeds, seeds.stop))
-        chunk = work / f"chunk_{c:04d}"
+        # named by its seeds: a resumed run with another chunk size cannot reuse it wrongly
+        name = f"seeds_{chunk_seeds_range.start:07d}_{chunk_seeds_range.stop:07d}"
+        chunk = work / name
         done = read_manifest(chunk)
         if done is None:
-            scratch = work / f"scratch_{c:04d}"
+            scratch = work / f"scratch_{name}"
             shutil.rmtree(scratch, ignore_errors=True)
             scratch.mkdir()
-            plan_h5, n_plan = _plan_chunk(task, chunk_seeds_range, scratch)
+            plan_h5, n_plan, errors = _plan_chunk(task, chunk_seeds_range, scratch)
+            if n_plan == 0 and len(errors) == len(chunk_seeds_range):
+                # every seed raised: a broken solution, not bad luck
+                raise DemoGenerationError(
+                    f"{task.name}: the planner solution raised on every seed of "
+                    f"{chunk_seeds_range.start}..{chunk_seeds_range.stop - 1}; first: {errors[0]}"
+                )
             td = None
             if plan_h5:
                 converted_h5 = _convert_chunk(task, plan_h5)
@@ -268,12 +332,14 @@ def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: in
             else:
                 td["episode"] = torch.unique_consecutive(td["seed"], return_inverse=True)[1]
             save_demos(td, chunk, {"seeds": [chunk_seeds_range.start, chunk_seeds_range.stop],
-                                   "planner_successes": n_plan, "converted": n_conv})
+                                   "planner_successes": n_plan, "converted": n_conv,
+                                   "planner_errors": errors[:5]})
             shutil.rmtree(scratch, ignore_errors=True)
             done = read_manifest(chunk)
         report.seeds_tried += done["seeds"][1] - done["seeds"][0]
         report.planner_successes += done["planner_successes"]
         report.converted += done["converted"]
+        planner_errors += done.get("planner_errors", [])
         if done["converted"]:
             chunks.append(chunk)
         if report.converted == 0 and report.planner_successes and c + 1 >= DEAD_CONVERSION_CHUNKS:
@@ -292,6 +358,7 @@ def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: in
             f"{task.name}: only {report.converted} of {task.num_demos} demos after "
             f"{report.seeds_tried} planner seeds ({report.planner_successes} plans succeeded); "
             "raise demo_seed_budget in the suite file"
+            + (f" (planner errors, e.g. {planner_errors[0]})" if planner_errors else "")
         )
     parts = [load_demos(c) for c in chunks]
     td = torch.cat([p.to_tensordict() for p in parts])
@@ -310,6 +377,23 @@ def generate_task(task, root: Path | None = None, progress=None, chunk_seeds: in
     return report
 
 
+def cached_report(entry: Path) -> TaskReport | None:
+    """The report of a complete, readable cache entry; ``None`` when it must be (re)made.
+
+    A damaged entry (say, a truncated data file) is moved aside to ``<entry>.damaged-<time>``
+    rather than deleted, and regenerated.
+    """
+    manifest = read_manifest(entry)
+    if manifest is None:
+        return None
+    try:
+        load_demos(entry)
+    except DemoCacheError:
+        entry.rename(entry.with_name(f"{entry.name}.damaged-{int(time.time())}"))
+        return None
+    return TaskReport(**{**manifest["report"], "cached": True})
+
+
 def _worker(task, root, progress) -> TaskReport:
     torch.set_num_threads(1)
     return generate_task(task, root, progress)
@@ -324,9 +408,9 @@ def generate_suite(suite, root: Path | None = None, workers: int = 2, tasks=None
     reports: dict[str, TaskReport] = {}
     pending = []
     for t in todo:
-        manifest = read_manifest(demo_entry(t, root))
-        if manifest is not None:
-            reports[t.name] = TaskReport(**{**manifest["report"], "cached": True})
+        cached = cached_report(demo_entry(t, root))
+        if cached is not None:
+            reports[t.name] = cached
         else:
             pending.append(t)
     total = sum(t.num_demos for t in pending)

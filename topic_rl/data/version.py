@@ -1,3 +1,7 @@
-"""Version of the on-disk demo format: bump it when the layout of stored demos changes."""
+"""Version of the on-disk demo format: bump it when the layout or meaning of stored demos changes.
 
-DEMO_FORMAT_VERSION = 1
+- 1: first layout.
+- 2: done/terminated only on an episode's last step; demos longer than the episode limit dropped.
+"""
+
+DEMO_FORMAT_VERSION = 2

@@ -38,17 +38,20 @@ def make_env(
         max_episode_steps=task.max_episode_steps,
     )
     kwargs.update(overrides)
-    return ManiSkillEnv(
-        task.env_id,
-        num_envs=num_envs,
-        sim_backend=sim_backend or ("gpu" if num_envs > 1 else suite.sim_backend),
-        render_mode=render_mode,
-        instruction=task.instruction_id if instruction_id is None else instruction_id,
-        num_instructions=len(suite.instructions),
-        action_dim=suite.action_dim,
-        env_kwargs=task.env_kwargs(),
-        **kwargs,
-    )
+    try:
+        return ManiSkillEnv(
+            task.env_id,
+            num_envs=num_envs,
+            sim_backend=sim_backend or ("gpu" if num_envs > 1 else suite.sim_backend),
+            render_mode=render_mode,
+            instruction=task.instruction_id if instruction_id is None else instruction_id,
+            num_instructions=len(suite.instructions),
+            action_dim=suite.action_dim,
+            env_kwargs=task.env_kwargs(),
+            **kwargs,
+        )
+    except ValueError as err:  # name the suite file and task the bad value came from
+        raise ValueError(f"{suite.path}: task {task.name}: {err}") from None
 
 
 def _make_worker_env(task: TaskSpec, suite: Suite, kwargs: dict) -> ManiSkillEnv:
@@ -58,13 +61,19 @@ def _make_worker_env(task: TaskSpec, suite: Suite, kwargs: dict) -> ManiSkillEnv
 
 
 def make_parallel_env(
-    task: TaskSpec, suite: Suite, num_workers: int = 2, **kwargs
+    task: TaskSpec, suite: Suite, num_workers: int = 2, reset_seeds: list[int] | None = None,
+    **kwargs,
 ) -> EnvBase:
     """``num_workers`` CPU-physics copies of a task in subprocesses (TorchRL ``ParallelEnv``).
 
-    With ``num_workers=1`` this returns a plain in-process env.
+    ``reset_seeds`` are dealt to the workers in turn (worker ``w`` resets with seeds
+    ``w, w + num_workers, ...``). With ``num_workers=1`` this returns a plain in-process env.
     """
     if num_workers <= 1:
-        return make_env(task, suite, **kwargs)
-    fn = functools.partial(_make_worker_env, task, suite, kwargs)
-    return ParallelEnv(num_workers, fn, mp_start_method="spawn")
+        return make_env(task, suite, reset_seeds=reset_seeds, **kwargs)
+    fns = [
+        functools.partial(_make_worker_env, task, suite,
+                          {**kwargs, "reset_seeds": None if reset_seeds is None else reset_seeds[w::num_workers]})
+        for w in range(num_workers)
+    ]
+    return ParallelEnv(num_workers, fns, mp_start_method="spawn")

@@ -23,7 +23,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
@@ -80,6 +80,9 @@ class ManiSkillEnv(EnvBase):
         render_mode: ManiSkill render mode (``"rgb_array"`` to record videos).
         action_dim: width of the suite's shared action space. A task whose controller has
             fewer dimensions (e.g. ``panda_stick`` has no gripper) ignores the trailing ones.
+        reset_seeds: episode seeds that successive resets use, in order (one per
+            sub-environment reset); a reset past the end raises. How fixed evaluation seeds
+            reach the workers of a ``ParallelEnv``, which forwards no ``episode_seed`` entry.
         env_kwargs: extra keyword arguments for ``gym.make``.
     """
 
@@ -96,6 +99,7 @@ class ManiSkillEnv(EnvBase):
         num_instructions: int = 1,
         render_mode: str | None = None,
         action_dim: int | None = None,
+        reset_seeds: Sequence[int] | None = None,
         env_kwargs: dict | None = None,
     ) -> None:
         import gymnasium as gym
@@ -140,6 +144,8 @@ class ManiSkillEnv(EnvBase):
         self.max_episode_steps = max_episode_steps or gym.registry[env_id].max_episode_steps
         self._instruction = torch.full(batch_size, instruction, dtype=torch.int64, device=device)
         self._pending_seed: int | None = None
+        self._reset_seeds = list(reset_seeds) if reset_seeds is not None else None
+        self._next_reset_seed = 0
 
         obs, _ = self._env.reset(seed=0)
         space = base.single_action_space
@@ -207,20 +213,47 @@ class ManiSkillEnv(EnvBase):
         )
 
     # -------------------------------------------------------------------------- EnvBase API
+    def _take_reset_seeds(self, n: int) -> list[int] | None:
+        if self._reset_seeds is None:
+            return None
+        i = self._next_reset_seed
+        if i + n > len(self._reset_seeds):
+            raise RuntimeError(
+                f"{self.env_id}: reset_seeds exhausted after {len(self._reset_seeds)} episode "
+                "seeds; give as many seeds as episodes will be reset"
+            )
+        self._next_reset_seed = i + n
+        return self._reset_seeds[i : i + n]
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        seed: Any = None
-        options: dict = {}
+        seeds: list[int] | None = None  # one per sub-environment being reset
+        idx = None
         if tensordict is not None:
-            if "episode_seed" in tensordict.keys():
-                seed = tensordict.get("episode_seed").reshape(-1).tolist()
-                seed = seed if self._batched else seed[0]
             reset_mask = tensordict.get("_reset", None)
             if self._batched and reset_mask is not None:
                 idx = reset_mask.reshape(self.num_envs).nonzero().squeeze(-1)
-                options["env_idx"] = idx
-                if seed is not None:
-                    seed = [seed[i] for i in idx.tolist()]
-        if seed is None and self._pending_seed is not None:
+            if "episode_seed" in tensordict.keys():
+                seeds = tensordict.get("episode_seed").reshape(-1).tolist()
+                if idx is not None:
+                    seeds = [seeds[i] for i in idx.tolist()]
+        if seeds is None:
+            seeds = self._take_reset_seeds(self.num_envs if idx is None else len(idx))
+        seed: Any = None
+        options: dict = {}
+        if idx is not None:
+            options["env_idx"] = idx
+        if seeds is not None:
+            if not self._batched:
+                seed = seeds[0]
+            elif idx is None:
+                seed = seeds
+            else:
+                # ManiSkill takes a full list on a partial reset: keep the others' seeds
+                full = [int(x) for x in self.base_env._episode_seed]
+                for i, value in zip(idx.tolist(), seeds):
+                    full[i] = int(value)
+                seed = full
+        elif self._pending_seed is not None:
             seed, self._pending_seed = self._pending_seed, None
         obs, info = self._env.reset(seed=seed, options=options)
         zeros = torch.zeros(self.batch_size + (1,), dtype=torch.bool, device=self.device)
@@ -245,8 +278,9 @@ class ManiSkillEnv(EnvBase):
         return tensordict.set("action", low + (high - low) * torch.rand(low.shape, device=self.device))
 
     def _set_seed(self, seed: int | None) -> None:
-        # ManiSkill seeds its main RNG at the next reset; later unseeded resets draw episode
-        # seeds from it, so one seed fixes the whole sequence of episodes.
+        # the next reset seeds ManiSkill with it; later unseeded resets continue ManiSkill's
+        # RNG streams, so within a process the sequence of episodes is fixed by this seed.
+        # (ParallelEnv.set_seed gives each worker its own seed.)
         self._pending_seed = seed
 
     def close(self, *, raise_if_closed: bool = True) -> None:

@@ -16,14 +16,16 @@ Example:
 
 from __future__ import annotations
 
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from topic_rl.envs.maniskill import OBS_MODES
+
 SPLITS = ("base", "incremental")
-OBS_MODES = ("state", "state_dict", "rgbd", "rgb", "depth")
 
 # the fields a task must end up with (from its own entry or the suite's defaults)
 _TASK_FIELDS = {
@@ -162,6 +164,9 @@ def _resolve_task(path: Path, i: int, entry: Any, defaults: dict) -> dict:
     for key, (typ, expected) in _OPTIONAL_TASK_FIELDS.items():
         if task.get(key) is not None:
             _check_type(path, f"{where}.{key}", task[key], typ, expected)
+    if not re.fullmatch(r"[A-Za-z0-9_]+-v\d+", task["env_id"]):
+        raise SuiteError(path, f"{where}.env_id", "a ManiSkill environment id such as 'PickCube-v1'",
+                         task["env_id"])
     if task["split"] not in SPLITS:
         raise SuiteError(path, f"{where}.split", f"one of {SPLITS}", task["split"])
     if task["obs_mode"] not in OBS_MODES:
@@ -219,7 +224,8 @@ def load_suite(path: str | Path) -> Suite:
     if not isinstance(entries, list) or not entries:
         raise SuiteError(path, "tasks", "a non-empty list of tasks", entries)
     shots = raw.get("shots", [1, 5])
-    if not isinstance(shots, list) or not all(isinstance(s, int) and s > 0 for s in shots):
+    if not isinstance(shots, list) or not shots or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in shots):
         raise SuiteError(path, "shots", "a list of positive integers such as [1, 5]", shots)
 
     resolved = [_resolve_task(path, i, e, defaults) for i, e in enumerate(entries)]

@@ -73,8 +73,9 @@ def configure_vulkan() -> Path | None:
     _CONFIGURED = None
     if os.environ.get("VK_ICD_FILENAMES") or os.environ.get("VK_DRIVER_FILES"):
         return None  # the user chose a driver
-    if any(glob.glob(g) for g in _GPU_ICD_GLOBS) and not os.environ.get("TOPIC_RL_FORCE_LAVAPIPE"):
-        return None  # a GPU driver is installed: leave it alone
+    gpu = any(glob.glob(g) for g in _GPU_ICD_GLOBS) and os.path.exists("/dev/nvidiactl")
+    if gpu and not os.environ.get("TOPIC_RL_FORCE_LAVAPIPE"):
+        return None  # an NVIDIA driver and device: leave them alone
     root = vulkan_dir()
     icd = root / "icd.json"
     libdir_file = root / "libdir"

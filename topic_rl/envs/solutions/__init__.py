@@ -6,7 +6,9 @@ Each ``solve(env, seed=None, debug=False, vis=False)`` follows the contract of M
 and executes a demo with mplib through ManiSkill's motion-planning solvers, and returns the last
 ``env.step`` tuple (whose info holds ``"success"``), or ``-1`` when planning fails. Create the
 env with ``obs_mode="none"``, ``control_mode="pd_joint_pos"``, ``sim_backend="cpu"`` and a
-``max_episode_steps`` above the task default (see each module).
+``max_episode_steps`` above the task default (see each module). Planning helpers shared by
+the solutions (straight-line plan chains, step-size retries, the corrected stick solver) live
+in :mod:`topic_rl.envs.solutions._planning`.
 
 Importing this package imports its parent ``topic_rl.envs`` first, which configures the Vulkan
 device before any module here imports sapien or mani_skill.
@@ -26,15 +28,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from topic_rl.envs.solutions import draw_svg, draw_triangle, poke_cube, roll_ball
-from topic_rl.envs.tasks import unstack_cube_solution
+from topic_rl.envs.solutions import draw_svg, draw_triangle, poke_cube, roll_ball, unstack_cube
 
 SOLUTIONS: dict[str, Callable[..., Any]] = {
     "PokeCube-v1": poke_cube.solve,
     "RollBall-v1": roll_ball.solve,
     "DrawTriangle-v1": draw_triangle.solve,
     "DrawSVG-v1": draw_svg.solve,
-    "UnstackCube-v1": unstack_cube_solution.solve,  # our own task (topic_rl.envs.tasks)
+    "UnstackCube-v1": unstack_cube.solve,  # our own task (topic_rl.envs.tasks)
 }
 """Env id -> ``solve(env, seed=None, debug=False, vis=False)``."""
 

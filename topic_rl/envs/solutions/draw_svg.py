@@ -15,16 +15,17 @@ in ``success_check`` (the registered ``max_episode_steps`` is 500 as well). Movi
 point with ``move_to_pose_with_screw`` (ManiSkill's approach) stops the arm at each of the 27
 outline points and takes too long. Here each *piece* of the motion (approach and touch-down;
 one stroke; lift, hover and touch-down between strokes) is planned as a chain of
-straight-line (screw) plans through its points, points closer than :data:`MIN_GAP` to the
-previous one are skipped, and the chained joint paths are re-parameterised in time *as one
-path* with TOPP-RA, so the arm only slows down at corners and stops only where a piece ends.
+straight-line (screw) plans through its points
+(:func:`~topic_rl.envs.solutions._planning.plan_screw_chain`), points closer than
+:data:`MIN_GAP` to the previous one are skipped, and the chained joint paths are
+re-parameterised in time *as one path* with TOPP-RA, so the arm only slows down at corners and stops only where a piece ends.
 The whole drawing is planned before the arm moves (a failed plan leaves no stray dots),
 trying another stick yaw if a plan hits a joint limit. The default outline takes 290-320
 steps (seeds 0-19; see :data:`MAX_EPISODE_STEPS`).
 
 ManiSkill's shipped solution builds ``PandaStickMotionPlanningSolver`` with an argument its
 base class does not take; this module uses the corrected
-:class:`~topic_rl.envs.solutions.draw_triangle.PandaStickSolver`. Like every module of this
+:class:`~topic_rl.envs.solutions._planning.PandaStickSolver`. Like every module of this
 package, importing it imports ``topic_rl.envs`` first, which configures Vulkan for sapien.
 """
 
@@ -37,12 +38,8 @@ import sapien
 from mani_skill.envs.sapien_env import BaseEnv
 from transforms3d.euler import euler2quat
 
-from topic_rl.envs.solutions.draw_triangle import (
-    DRAW_CLEARANCE,
-    HOVER_HEIGHT,
-    YAWS,
-    PandaStickSolver,
-)
+from topic_rl.envs.solutions._planning import PandaStickSolver, plan_screw_chain
+from topic_rl.envs.solutions.draw_triangle import DRAW_CLEARANCE, HOVER_HEIGHT, YAWS
 
 MAX_EPISODE_STEPS = 500
 """Episode limit to make the env with: the task cannot run past 500 steps (see above)."""
@@ -55,7 +52,8 @@ MIN_GAP = 0.005
 SCREW_QPOS_STEPS = (0.02, 0.023, 0.017)
 """Joint-space steps (rad) of the straight-line plans, small so their joint paths stay
 straight. mplib's ``plan_screw`` fails spuriously when its last step happens to be shorter
-than 1e-4, so a failed plan is retried with the next step size."""
+than 1e-4, so a failed plan is retried with the next step size (see
+:func:`~topic_rl.envs.solutions._planning.plan_screw`)."""
 SCREW_TIME_STEP = 0.005
 """Sampling time of the straight-line plans: dense samples for the joint-path spline."""
 PATH_MIN_SPACING = 2e-3
@@ -107,37 +105,18 @@ def _pieces(base_env: BaseEnv, q: np.ndarray) -> list[list[sapien.Pose]]:
     return pieces
 
 
-def _plan_screw(
-    planner: PandaStickSolver, pose: sapien.Pose, qpos: np.ndarray
-) -> dict[str, Any] | None:
-    """A straight-line plan from ``qpos`` to ``pose``, densely sampled; ``None`` on failure."""
-    for qpos_step in SCREW_QPOS_STEPS:
-        result = planner.planner.plan_screw(
-            np.concatenate([pose.p, pose.q]),
-            qpos,
-            qpos_step=qpos_step,
-            time_step=SCREW_TIME_STEP,
-        )
-        if result["status"] == "Success":
-            return result
-    return None
-
-
 def _plan_piece(
     planner: PandaStickSolver, poses: list[sapien.Pose], qpos: np.ndarray
 ) -> np.ndarray | None:
     """Joint positions (one row per control step) through ``poses`` from ``qpos``: chained
     straight-line plans, re-timed as one path; ``None`` if a straight-line plan fails."""
-    path = [qpos[None]]
-    for pose in poses:
-        result = _plan_screw(planner, pose, qpos)
-        if result is None:
-            return None
-        if len(result["position"]) > 0:
-            path.append(result["position"])
-            qpos = qpos.copy()
-            qpos[: result["position"].shape[1]] = result["position"][-1]
-    samples = np.concatenate(path)
+    plans = plan_screw_chain(
+        planner, poses, qpos, qpos_steps=SCREW_QPOS_STEPS, time_step=SCREW_TIME_STEP
+    )
+    if plans is None:
+        return None
+    paths = [plan["position"] for plan in plans if len(plan["position"]) > 0]
+    samples = np.concatenate([qpos[None], *paths])
     kept = [samples[0]]
     for sample in samples[1:]:
         if np.linalg.norm(sample - kept[-1]) >= PATH_MIN_SPACING:

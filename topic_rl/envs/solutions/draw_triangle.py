@@ -10,9 +10,10 @@ another start vertex, drawing direction or stick yaw (the stick is symmetric) is
 
 ManiSkill's shipped solution builds ``PandaStickMotionPlanningSolver``, whose ``__init__``
 forwards ``visualize_target_grasp_pose`` to ``BaseMotionPlanningSolver.__init__``, which has
-no such parameter (hence "takes from 2 to 8 positional arguments but 9 were given"). Here a
-small subclass of ``BaseMotionPlanningSolver`` passes the arguments correctly; it uses the
-base class' gripper-less ``follow_path`` (the stick has a 7-D ``pd_joint_pos`` action).
+no such parameter (hence "takes from 2 to 8 positional arguments but 9 were given"). This
+module uses the corrected :class:`~topic_rl.envs.solutions._planning.PandaStickSolver`, a
+small subclass of ``BaseMotionPlanningSolver`` that passes the arguments correctly and uses
+the base class' gripper-less ``follow_path`` (the stick has a 7-D ``pd_joint_pos`` action).
 
 The task places one dot per control step and has ``MAX_DOTS = 300`` dots, so an episode can
 never run past 300 steps (stepping further raises ``IndexError``); this plan takes 140-185.
@@ -27,10 +28,9 @@ from typing import Any
 import numpy as np
 import sapien
 from mani_skill.envs.sapien_env import BaseEnv
-from mani_skill.examples.motionplanning.base_motionplanner.motionplanner import (
-    BaseMotionPlanningSolver,
-)
 from transforms3d.euler import euler2quat
+
+from topic_rl.envs.solutions._planning import PandaStickSolver, plan_screw_chain
 
 HOVER_HEIGHT = 0.05
 """Height of the stick tip above the canvas when moving to the first vertex (no dots)."""
@@ -38,50 +38,6 @@ DRAW_CLEARANCE = 0.002
 """Tip height above the canvas surface while drawing (dots appear below 8 mm)."""
 YAWS = (0.0, np.pi / 2, -np.pi / 2, np.pi)
 """Stick yaws about its own axis to try, relative to the rest pose."""
-
-
-class PandaStickSolver(BaseMotionPlanningSolver):
-    """Planner for the gripper-less ``panda_stick`` robot (fixed ManiSkill stick solver)."""
-
-    MOVE_GROUP = "panda_hand_tcp"
-
-    def __init__(
-        self,
-        env: Any,
-        debug: bool = False,
-        vis: bool = False,
-        base_pose: Any = None,
-        print_env_info: bool = False,
-        joint_vel_limits: float = 0.9,
-        joint_acc_limits: float = 0.9,
-    ) -> None:
-        super().__init__(
-            env,
-            debug=debug,
-            vis=vis,
-            base_pose=base_pose,
-            print_env_info=print_env_info,
-            joint_vel_limits=joint_vel_limits,
-            joint_acc_limits=joint_acc_limits,
-        )
-
-
-def _plan_screw_chain(
-    planner: BaseMotionPlanningSolver, poses: list[sapien.Pose]
-) -> list[dict[str, Any]] | None:
-    """Straight-line plans through ``poses`` from the current qpos; ``None`` if any fails."""
-    qpos = planner.robot.get_qpos().cpu().numpy()[0].copy()
-    plans = []
-    for pose in poses:
-        result = planner.planner.plan_screw(
-            np.concatenate([pose.p, pose.q]), qpos, time_step=planner.base_env.control_timestep
-        )
-        if result["status"] != "Success":
-            return None
-        plans.append(result)
-        qpos = qpos.copy()
-        qpos[: result["position"].shape[1]] = result["position"][-1]
-    return plans
 
 
 def _candidate_strokes(corners: list[np.ndarray], rot: np.ndarray) -> list[list[sapien.Pose]]:
@@ -117,7 +73,7 @@ def solve(env: Any, seed: int | None = None, debug: bool = False, vis: bool = Fa
 
     # Plan the whole drawing before moving, so that a failed plan leaves no stray dots.
     for poses in _candidate_strokes(corners, rot):
-        plans = _plan_screw_chain(planner, poses)
+        plans = plan_screw_chain(planner, poses)
         if plans is not None:
             break
     else:

@@ -9,9 +9,10 @@ pose relative to the tool centre point is measured after the grasp, so a small s
 grasp does not shift the poke. A few settling steps at the end let the arm come to rest
 (success also requires a static robot).
 
-Everything is planned with straight-line (screw) motions before the arm moves, for a few grasp
-points along the peg and both gripper yaws, since a far cube puts the push near the arm's
-reach limit. Like every module of this package, importing it imports ``topic_rl.envs`` first,
+Everything is planned with chained straight-line (screw) motions
+(:func:`~topic_rl.envs.solutions._planning.plan_screw_chain`) before the arm moves, for a few
+grasp points along the peg and both gripper yaws, since a far cube puts the push near the
+arm's reach limit. Like every module of this package, importing it imports ``topic_rl.envs`` first,
 which configures Vulkan for sapien.
 """
 
@@ -31,6 +32,14 @@ from mani_skill.examples.motionplanning.panda.motionplanner import (
     PandaArmMotionPlanningSolver,
 )
 
+from topic_rl.envs.solutions._planning import (
+    Plan,
+    current_qpos,
+    end_qpos,
+    make_arm_planner,
+    plan_screw_chain,
+)
+
 FINGER_LENGTH = 0.025
 GRASP_OFFSETS_X = (-0.09, -0.06, -0.03)
 """Grasp points along the peg to try, relative to its centre (negative: towards the tail);
@@ -47,29 +56,6 @@ SETTLE_STEPS = 10
 def _tcp_target_for_head(head_target: sapien.Pose, tcp_to_head: sapien.Pose) -> sapien.Pose:
     """TCP pose that puts the peg head at ``head_target`` given the grasp transform."""
     return head_target * tcp_to_head.inv()
-
-
-def _plan_screw_chain(
-    planner: PandaArmMotionPlanningSolver,
-    poses: list[sapien.Pose],
-    qpos: np.ndarray | None = None,
-) -> list[dict[str, Any]] | None:
-    """Straight-line plans through ``poses`` from ``qpos`` (default: the current qpos);
-    ``None`` if any fails."""
-    if qpos is None:
-        qpos = planner.robot.get_qpos().cpu().numpy()[0]
-    qpos = qpos.copy()
-    plans = []
-    for pose in poses:
-        result = planner.planner.plan_screw(
-            np.concatenate([pose.p, pose.q]), qpos, time_step=planner.base_env.control_timestep
-        )
-        if result["status"] != "Success":
-            return None
-        plans.append(result)
-        qpos = qpos.copy()
-        qpos[: result["position"].shape[1]] = result["position"][-1]
-    return plans
 
 
 def _carry_and_push_poses(
@@ -96,7 +82,7 @@ def _carry_and_push_poses(
 
 def _plan_demo(
     planner: PandaArmMotionPlanningSolver,
-) -> tuple[list[dict[str, Any]], list[dict[str, Any]]] | None:
+) -> tuple[list[Plan], list[Plan]] | None:
     """First grasp candidate whose whole demo plans: (reach + grasp plans, carry + push plans).
 
     The carry and push are planned with the peg where it would be if the grasp did not move it.
@@ -113,13 +99,11 @@ def _plan_demo(
     for offset, sign in itertools.product(GRASP_OFFSETS_X, (1.0, -1.0)):
         center = (peg_pose * sapien.Pose([offset, 0, 0])).p
         grasp = base_env.agent.build_grasp_pose(approaching, sign * closing, center)
-        to_grasp = _plan_screw_chain(planner, [grasp * sapien.Pose([0, 0, -0.05]), grasp])
+        to_grasp = plan_screw_chain(planner, [grasp * sapien.Pose([0, 0, -0.05]), grasp])
         if to_grasp is None:
             continue
         poses = _carry_and_push_poses(base_env, grasp, grasp.inv() * head_pose)
-        qpos_grasp = planner.robot.get_qpos().cpu().numpy()[0].copy()
-        qpos_grasp[: to_grasp[-1]["position"].shape[1]] = to_grasp[-1]["position"][-1]
-        rest = _plan_screw_chain(planner, poses, qpos_grasp)
+        rest = plan_screw_chain(planner, poses, end_qpos(current_qpos(planner), to_grasp[-1]))
         if rest is not None:
             return to_grasp, rest
     return None
@@ -129,14 +113,7 @@ def solve(env: Any, seed: int | None = None, debug: bool = False, vis: bool = Fa
     """Grasp the peg and poke the cube into the goal; return the last step tuple or -1."""
     env.reset(seed=seed)
     base_env: BaseEnv = env.unwrapped
-    planner = PandaArmMotionPlanningSolver(
-        env,
-        debug=debug,
-        vis=vis,
-        base_pose=base_env.agent.robot.pose,
-        visualize_target_grasp_pose=vis,
-        print_env_info=False,
-    )
+    planner = make_arm_planner(env, debug=debug, vis=vis)
     demo = _plan_demo(planner)
     if demo is None:
         print("PokeCube: no straight-line plan grasps the peg and pokes the cube")
@@ -153,7 +130,7 @@ def solve(env: Any, seed: int | None = None, debug: bool = False, vis: bool = Fa
     # fall back to the plan made for the ideal grasp.
     tcp_pose = base_env.agent.tcp.pose.sp
     tcp_to_head = tcp_pose.inv() * base_env.peg_head_pose.sp
-    plans = _plan_screw_chain(planner, _carry_and_push_poses(base_env, tcp_pose, tcp_to_head))
+    plans = plan_screw_chain(planner, _carry_and_push_poses(base_env, tcp_pose, tcp_to_head))
     plans = plans or rest
     for plan in plans[:-1]:
         planner.follow_path(plan)

@@ -14,7 +14,8 @@ from the rest pose often runs into joint limits. The whole approach (hover above
 descend, stroke) is therefore planned before anything is executed, trying in turn: fingers
 vertical, then fingers tilted back towards the robot (the wrist leans away from the base;
 reachable almost everywhere, but the strike is less accurate), each for both fingertip yaws
-and a few hover heights, using straight-line motions only; and as a last resort RRTConnect
+and a few hover heights, using straight-line motions only
+(:func:`~topic_rl.envs.solutions._planning.plan_screw`); and as a last resort RRTConnect
 to the hover pose with the ball as an obstacle (the planner otherwise ignores the ball and a
 sampled path can sweep through it).
 
@@ -49,6 +50,14 @@ from mani_skill.examples.motionplanning.panda.motionplanner import (
     PandaArmMotionPlanningSolver,
 )
 
+from topic_rl.envs.solutions._planning import (
+    Plan,
+    current_qpos,
+    end_qpos,
+    make_arm_planner,
+    plan_screw,
+)
+
 FINGERTIP_HALF_DEPTH = 0.00875
 """Half the fingertip pad thickness along the hand x axis (panda_v2.urdf: 17.5 mm)."""
 BACK_OFF = 0.04
@@ -68,28 +77,6 @@ STRIKE_ACC_LIMIT = 15.0
 MAX_ROLL_STEPS = 150
 """Steps to wait for the ball to reach the goal centre after the stroke."""
 
-Plan = dict[str, Any]
-
-
-def _full_qpos(planner: PandaArmMotionPlanningSolver, arm_qpos: np.ndarray | None) -> np.ndarray:
-    """Robot qpos (arm + fingers) with the arm part replaced by ``arm_qpos``."""
-    qpos = planner.robot.get_qpos().cpu().numpy()[0].copy()
-    if arm_qpos is not None:
-        qpos[: len(arm_qpos)] = arm_qpos
-    return qpos
-
-
-def _plan_screw(
-    planner: PandaArmMotionPlanningSolver, pose: sapien.Pose, arm_qpos: np.ndarray | None
-) -> Plan | None:
-    """Straight-line plan to ``pose`` from ``arm_qpos`` (default: the current qpos)."""
-    result = planner.planner.plan_screw(
-        np.concatenate([pose.p, pose.q]),
-        _full_qpos(planner, arm_qpos),
-        time_step=planner.base_env.control_timestep,
-    )
-    return result if result["status"] == "Success" else None
-
 
 def _plan_rrt_around_ball(
     planner: PandaArmMotionPlanningSolver, pose: sapien.Pose, ball_p: np.ndarray, radius: float
@@ -101,7 +88,7 @@ def _plan_rrt_around_ball(
     planner.planner.update_point_cloud(ball_p + dirs * radius)
     result = planner.planner.plan_qpos_to_pose(
         np.concatenate([pose.p, pose.q]),
-        _full_qpos(planner, None),
+        current_qpos(planner),
         time_step=planner.base_env.control_timestep,
         use_point_cloud=True,
         wrt_world=True,
@@ -113,7 +100,7 @@ def _plan_rest(
     planner: PandaArmMotionPlanningSolver, to_above: Plan, start: sapien.Pose, end: sapien.Pose
 ) -> list[Plan] | None:
     """Plan descend (hover -> start) and the fast stroke (start -> end) after ``to_above``."""
-    to_start = _plan_screw(planner, start, to_above["position"][-1])
+    to_start = plan_screw(planner, start, end_qpos(current_qpos(planner), to_above))
     if to_start is None:
         return None
     mp = planner.planner
@@ -121,7 +108,7 @@ def _plan_rest(
     mp.joint_vel_limits = np.full_like(vel, STRIKE_VEL_LIMIT)
     mp.joint_acc_limits = np.full_like(acc, STRIKE_ACC_LIMIT)
     try:
-        stroke = _plan_screw(planner, end, to_start["position"][-1])
+        stroke = plan_screw(planner, end, end_qpos(current_qpos(planner), to_start))
     finally:
         mp.joint_vel_limits, mp.joint_acc_limits = vel, acc
     if stroke is None:
@@ -168,7 +155,7 @@ def _plan_approach_and_stroke(planner: PandaArmMotionPlanningSolver) -> list[Pla
     # Straight-line motions only.
     for start, end, hovers in candidates:
         for above in hovers:
-            to_above = _plan_screw(planner, above, None)
+            to_above = plan_screw(planner, above)
             if to_above is not None:
                 plans = _plan_rest(planner, to_above, start, end)
                 if plans is not None:
@@ -212,15 +199,7 @@ def _wait_for_goal(planner: PandaArmMotionPlanningSolver, max_steps: int) -> Any
 def solve(env: Any, seed: int | None = None, debug: bool = False, vis: bool = False) -> Any:
     """Strike the ball towards the goal; return the last step tuple, or -1 if planning fails."""
     env.reset(seed=seed)
-    base_env: BaseEnv = env.unwrapped
-    planner = PandaArmMotionPlanningSolver(
-        env,
-        debug=debug,
-        vis=vis,
-        base_pose=base_env.agent.robot.pose,
-        visualize_target_grasp_pose=vis,
-        print_env_info=False,
-    )
+    planner = make_arm_planner(env, debug=debug, vis=vis)
     plans = _plan_approach_and_stroke(planner)
     if plans is None:
         print("RollBall: no approach and stroke could be planned")

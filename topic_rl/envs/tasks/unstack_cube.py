@@ -50,7 +50,7 @@ from mani_skill.utils.structs.pose import Pose
 from transforms3d.euler import euler2quat
 
 #: Episode limit: planned demos take 119-171 steps (mean ~140 over 220 seeds, see
-#: ``unstack_cube_solution``), so 200 leaves margin without allowing much dawdling.
+#: ``topic_rl.envs.solutions.unstack_cube``), so 200 leaves margin without allowing much dawdling.
 MAX_EPISODE_STEPS = 200
 
 CUBE_HALF_SIZE = 0.02

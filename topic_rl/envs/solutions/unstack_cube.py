@@ -1,4 +1,5 @@
-"""Motion-planning demo solution for ``UnstackCube-v1``.
+"""Motion-planning demo solution for ``UnstackCube-v1`` (the task of
+:mod:`topic_rl.envs.tasks.unstack_cube`).
 
 Written in the style of ManiSkill3's Panda planner solutions (``mani_skill.examples.
 motionplanning.panda.solutions``), so it plugs into the same demo pipeline: :func:`solve`
@@ -11,11 +12,12 @@ retreat straight up -> hold still until the env reports success (a few steps at 
 
 The env must use ``control_mode="pd_joint_pos"`` (or ``"pd_joint_pos_vel"``); demos are
 recorded with ``obs_mode="none"``, ``render_mode="rgb_array"`` and ``sim_backend="cpu"``.
+Importing this module imports :mod:`topic_rl.envs.tasks`, which registers the task (and, like
+every module of this package, ``topic_rl.envs`` first, which configures Vulkan for sapien).
 
 Example:
     >>> import gymnasium as gym
-    >>> import topic_rl.envs.tasks  # registers UnstackCube-v1
-    >>> from topic_rl.envs.tasks.unstack_cube_solution import solve
+    >>> from topic_rl.envs.solutions.unstack_cube import solve  # registers UnstackCube-v1
     >>> env = gym.make("UnstackCube-v1", obs_mode="none", control_mode="pd_joint_pos",
     ...                render_mode="rgb_array", sim_backend="cpu")
     >>> res = solve(env, seed=0)  # doctest: +SKIP
@@ -38,6 +40,9 @@ from mani_skill.examples.motionplanning.panda.motionplanner import (
     PandaArmMotionPlanningSolver,
 )
 from transforms3d.euler import euler2quat
+
+import topic_rl.envs.tasks  # noqa: F401  (registers UnstackCube-v1)
+from topic_rl.envs.solutions._planning import make_arm_planner
 
 FINGER_LENGTH = 0.025
 #: TCP above cube A's centre at the grasp, so the fingertips stay clear of cube B's top.
@@ -97,14 +102,7 @@ def solve(
     assert env.unwrapped.control_mode in ("pd_joint_pos", "pd_joint_pos_vel"), (
         env.unwrapped.control_mode
     )
-    planner = PandaArmMotionPlanningSolver(
-        env,
-        debug=debug,
-        vis=vis,
-        base_pose=env.unwrapped.agent.robot.pose,
-        visualize_target_grasp_pose=vis,
-        print_env_info=False,
-    )
+    planner = make_arm_planner(env, debug=debug, vis=vis)
     base = env.unwrapped
     try:
         grasp_pose = _find_grasp_pose(planner, base)

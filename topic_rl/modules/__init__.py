@@ -1,0 +1,1 @@
+"""TensorDictModules of the policy: text encoder, tokenizers, transformer, prompts, heads."""

@@ -1,0 +1,135 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+
+from topic_rl.modules.heads import ChunkActionHead
+from topic_rl.modules.policy import backbone, make_policy, policy_weights
+from topic_rl.modules.text import FrozenTextEncoder
+from topic_rl.modules.tokenizers import StateDictTokenizer
+from topic_rl.modules.transformer import MultiViewTransformer
+
+ENTRIES = [("agent", "qpos"), ("agent", "qvel"), ("extra", "tcp_pose"), ("extra", "is_grasped")]
+INSTRUCTIONS = ["push the cube to the goal", "pick up the cube", "stack the red cube"]
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    return FrozenTextEncoder()
+
+
+def _obs(b=4):
+    return TensorDict({"agent": {"qpos": torch.randn(b, 9), "qvel": torch.randn(b, 9)},
+                       "extra": {"tcp_pose": torch.randn(b, 7), "is_grasped": torch.zeros(b, dtype=torch.bool)}},
+                      batch_size=[b])
+
+
+def _batch(instruction, b=4):
+    return TensorDict({"observation": _obs(b), "instruction": torch.full((b,), instruction)}, batch_size=[b])
+
+
+@pytest.fixture(scope="module")
+def policy(encoder):
+    torch.manual_seed(0)
+    return make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2, heads=4)
+
+
+def test_keys_and_shapes(policy):
+    td = policy(_batch(0))
+    assert td["action_chunk"].shape == (4, 8, 7)
+    assert td["language", "tokens"].shape[:2] == (4, 16) and td["language", "tokens"].shape[-1] == 32
+    assert td["obs_tokens", "tokens"].shape == (4, len(ENTRIES), 32)
+    assert td["features", "x"].shape == (4, 16 + len(ENTRIES), 32)
+
+
+def test_instruction_changes_action(policy):
+    batch = _batch(0)
+    other = batch.clone().set("instruction", torch.full((4,), 2))
+    assert not torch.allclose(policy(batch)["action_chunk"], policy(other)["action_chunk"])
+
+
+def test_new_task_entries_need_no_new_parameters(encoder, policy):
+    tokenizer = policy.module[2].module
+    before = sum(p.numel() for p in tokenizer.parameters())
+    tokenizer.register_names([("extra", "peg_pose")], encoder)
+    obs = _obs().set(("extra", "peg_pose"), torch.randn(4, 7))
+    tokens, mask = tokenizer(obs)
+    assert tokens.shape[1] == len(ENTRIES) + 1 and mask.all()
+    assert sum(p.numel() for p in tokenizer.parameters()) == before
+    with pytest.raises(KeyError, match="register_names"):
+        tokenizer(_obs().set(("extra", "never_seen"), torch.randn(4, 3)))
+    with pytest.raises(ValueError, match="max_entry_dim"):
+        StateDictTokenizer(8, max_entry_dim=4)._value(torch.randn(2, 9), 1, "qpos")
+
+
+def test_prompt_tokens_change_the_output():
+    torch.manual_seed(0)
+    mvte = MultiViewTransformer(width=16, depth=1, heads=2)
+    lang, obs = torch.randn(2, 3, 16), torch.randn(2, 4, 16)
+    m, k = torch.ones(2, 3, dtype=torch.bool), torch.ones(2, 4, dtype=torch.bool)
+    plain, _, no_prompts = mvte(lang, m, obs, k)
+    prompted, _, p_hat = mvte(lang, m, obs, k, prompts=torch.randn(2, 5, 16))
+    assert no_prompts.shape == (2, 0, 16) and p_hat.shape == (2, 5, 16)
+    assert plain.shape == prompted.shape and not torch.allclose(plain, prompted)
+
+
+def test_padding_is_ignored():
+    torch.manual_seed(0)
+    mvte = MultiViewTransformer(width=16, depth=1, heads=2).eval()
+    head = ChunkActionHead(16, horizon=2, action_dim=3).eval()
+    lang, obs = torch.randn(1, 3, 16), torch.randn(1, 2, 16)
+    mask = torch.tensor([[True, True, False]])
+    k = torch.ones(1, 2, dtype=torch.bool)
+    garbage = lang.clone()
+    garbage[0, 2] = 100.0  # a padded position's value must not matter
+    a = head(*mvte(lang, mask, obs, k)[:2])
+    b = head(*mvte(garbage, mask, obs, k)[:2])
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_backbone_and_weights_split_every_parameter_once(policy):
+    r = {id(p) for p in backbone(policy).parameters()}
+    w = {id(p) for p in policy_weights(policy).parameters()}
+    every = [id(p) for p in policy.parameters()]
+    assert r and w and not (r & w)
+    assert sorted(r | w) == sorted(set(every)) and len(every) == len(set(every))
+    assert isinstance(policy_weights(policy).module, ChunkActionHead)
+
+
+def test_prompt_slot(encoder):
+    prompts = TensorDictModule(lambda x: torch.randn(x.shape[0], 5, 32), in_keys=["instruction"],
+                               out_keys=["prompts"])
+    policy = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, width=32, depth=1,
+                         prompt_key="prompts")
+    td = TensorDictSequential(prompts, policy)(_batch(1))
+    assert td["features", "prompts"].shape == (4, 5, 32)
+    assert td["action_chunk"].shape == (4, 8, 7)
+
+
+def test_policy_on_real_demo_batches_with_torchrl_bcloss(encoder, demo_cache, tiny_suite):
+    from torchrl.objectives import BCLoss
+
+    from topic_rl.data.buffers import build_session_buffers
+
+    buffers = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=0, root=demo_cache)
+    batch = buffers.sample(0, 64)
+    entries = set()
+    for task_batch in batch.tensordicts:
+        entries |= set(task_batch["observation"].keys(True, True))
+    torch.manual_seed(0)
+    policy = make_policy(tiny_suite.instructions, encoder, entries, action_dim=7, horizon=4,
+                         width=32, depth=1)
+    loss = BCLoss(policy, loss_function="l1")
+    loss.set_keys(action="action_chunk", pad_mask="action_is_pad")
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    fixed = [td.clone() for td in batch.tensordicts]  # tasks have different state entries
+
+    def total():
+        return sum(loss(td)["loss_bc"] for td in fixed) / len(fixed)
+
+    first = total().item()
+    for _ in range(60):
+        opt.zero_grad()
+        total().backward()
+        opt.step()
+    assert total().item() < 0.7 * first

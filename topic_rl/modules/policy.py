@@ -1,0 +1,75 @@
+"""The vision-language transformer policy, assembled from TensorDictModules.
+
+``instruction`` -> frozen instruction tokens -> language projection ┐
+``observation`` -> state-dict tokenizer ─────────────────────────────┴> MVTE -> action head
+-> ``action_chunk`` ``[*B, H, A]``.
+
+The parameters split cleanly (SPEC: backbone R and policy weights W): :func:`backbone`
+holds the tokenizers, the language projection and the MVTE; :func:`policy_weights` is the
+action head. Continual-learning strategies freeze R and copy, train and merge W.
+
+Example:
+    >>> from topic_rl.modules.policy import make_policy  # doctest: +SKIP
+    >>> policy = make_policy(suite.instructions, encoder, state_entries, action_dim=7)  # doctest: +SKIP
+    >>> policy(batch)["action_chunk"].shape  # doctest: +SKIP
+    torch.Size([256, 8, 7])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+
+from topic_rl.modules.heads import ChunkActionHead
+from topic_rl.modules.text import FrozenTextEncoder, InstructionTable
+from topic_rl.modules.tokenizers import LanguageProjection, StateDictTokenizer
+from topic_rl.modules.transformer import MultiViewTransformer
+
+ACTION_KEY = "action_chunk"
+
+
+def make_policy(
+    instructions: Sequence[str],
+    encoder: FrozenTextEncoder,
+    state_entries: Iterable[tuple[str, ...] | str],
+    *,
+    action_dim: int,
+    horizon: int = 8,
+    width: int = 128,
+    depth: int = 3,
+    heads: int = 4,
+    max_tokens: int = 16,
+    max_entry_dim: int = 32,
+    prompt_key=None,
+) -> TensorDictSequential:
+    """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
+    (written by a prompt module placed before the MVTE); ``None`` is the plain policy."""
+    tokenizer = StateDictTokenizer(width, max_entry_dim)
+    tokenizer.register_names(state_entries, encoder)
+    mvte_in = [("language", "tokens"), ("language", "mask"), ("obs_tokens", "tokens"),
+               ("obs_tokens", "mask")] + ([prompt_key] if prompt_key is not None else [])
+    return TensorDictSequential(
+        TensorDictModule(InstructionTable(instructions, encoder, max_tokens),
+                         in_keys=["instruction"],
+                         out_keys=[("language", "embedding"), ("language", "mask")]),
+        TensorDictModule(LanguageProjection(width), in_keys=[("language", "embedding"), ("language", "mask")],
+                         out_keys=[("language", "tokens"), ("language", "mask")]),
+        TensorDictModule(tokenizer, in_keys=["observation"],
+                         out_keys=[("obs_tokens", "tokens"), ("obs_tokens", "mask")]),
+        TensorDictModule(MultiViewTransformer(width, depth, heads), in_keys=mvte_in,
+                         out_keys=[("features", "x"), ("features", "mask"), ("features", "prompts")]),
+        TensorDictModule(ChunkActionHead(width, horizon, action_dim),
+                         in_keys=[("features", "x"), ("features", "mask")], out_keys=[ACTION_KEY]),
+    )
+
+
+def backbone(policy: TensorDictSequential) -> nn.ModuleList:
+    """R: every module of the policy but the action head."""
+    return nn.ModuleList(list(policy.module)[:-1])
+
+
+def policy_weights(policy: TensorDictSequential) -> nn.Module:
+    """W: the action head."""
+    return policy.module[-1]

@@ -1,0 +1,102 @@
+"""Observation and language tokenizers: inputs -> tokens of width C with validity masks.
+
+- :class:`StateDictTokenizer`: one token per entry of ManiSkill's state dict (``agent/qpos``,
+  ``extra/tcp_pose``, ...). Token = a shared projection of the zero-padded value plus a
+  projection of the frozen text embedding of the entry's *name*, so a new task's new entries
+  get meaningful tokens with no new parameters (register their names first).
+- :class:`LanguageProjection`: frozen instruction token embeddings -> width C.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from topic_rl.modules.text import FrozenTextEncoder
+    >>> from topic_rl.modules.tokenizers import StateDictTokenizer
+    >>> tok = StateDictTokenizer(width=64, max_entry_dim=16)
+    >>> tok.register_names(["agent/qpos", "extra/tcp_pose"], FrozenTextEncoder())  # doctest: +SKIP
+    >>> obs = TensorDict({"agent": {"qpos": torch.randn(4, 9)},
+    ...                   "extra": {"tcp_pose": torch.randn(4, 7)}}, batch_size=[4])
+    >>> tokens, mask = tok(obs)  # doctest: +SKIP
+    >>> tokens.shape  # doctest: +SKIP
+    torch.Size([4, 2, 64])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from torch import nn
+
+TEXT_DIM = 384  # all-MiniLM-L6-v2
+
+
+def entry_name(key: tuple[str, ...] | str) -> str:
+    """The text a state entry's name is embedded from: ``("agent", "qpos")`` -> ``"agent qpos"``."""
+    parts = (key,) if isinstance(key, str) else key
+    return " ".join(p.replace("_", " ") for p in parts)
+
+
+class StateDictTokenizer(nn.Module):
+    """One token per state-dict entry (see module docstring).
+
+    Args:
+        width: token width C.
+        max_entry_dim: values are zero-padded to this many numbers (an entry wider raises).
+        text_dim: width of the frozen name embeddings.
+    """
+
+    def __init__(self, width: int, max_entry_dim: int = 32, text_dim: int = TEXT_DIM):
+        super().__init__()
+        self.max_entry_dim = max_entry_dim
+        self.value_proj = nn.Linear(max_entry_dim, width)
+        self.name_proj = nn.Linear(text_dim, width)
+        self.names: dict[str, int] = {}
+        self.register_buffer("name_table", torch.zeros(0, text_dim))
+
+    def register_names(self, keys: Iterable[tuple[str, ...] | str], encoder) -> None:
+        """Embed entry names once (frozen); call for every new task's entries before use."""
+        new = [entry_name(k) for k in keys]
+        new = [n for n in dict.fromkeys(new) if n not in self.names]
+        if not new:
+            return
+        emb = encoder.encode_sentences(new).to(self.name_table)
+        for n in new:
+            self.names[n] = len(self.names)
+        self.name_table = torch.cat([self.name_table, emb])
+
+    def _value(self, value: torch.Tensor, batch_dims: int, key) -> torch.Tensor:
+        value = value.float().reshape(*value.shape[:batch_dims], -1)
+        if value.shape[-1] > self.max_entry_dim:
+            raise ValueError(f"state entry {key} has {value.shape[-1]} numbers, more than "
+                             f"max_entry_dim={self.max_entry_dim}; raise max_entry_dim")
+        return F.pad(value, (0, self.max_entry_dim - value.shape[-1]))
+
+    def forward(self, observation: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Tokens ``[*B, K, C]`` (entries in sorted key order) and mask ``[*B, K]``."""
+        keys = sorted(observation.keys(include_nested=True, leaves_only=True))
+        batch_dims = observation.batch_dims
+        ids = []
+        for key in keys:
+            name = entry_name(key)
+            if name not in self.names:
+                raise KeyError(f"state entry {key} has no name embedding: call "
+                               "register_names(...) with this task's entries first")
+            ids.append(self.names[name])
+        values = torch.stack([self._value(observation.get(k), batch_dims, k) for k in keys], -2)
+        names = self.name_table[torch.tensor(ids, device=self.name_table.device)]
+        tokens = self.value_proj(values) + self.name_proj(names)
+        mask = torch.ones(tokens.shape[:-1], dtype=torch.bool, device=tokens.device)
+        return tokens, mask
+
+
+class LanguageProjection(nn.Module):
+    """Frozen language token embeddings ``[*B, m, 384]`` -> tokens ``[*B, m, C]``."""
+
+    def __init__(self, width: int, text_dim: int = TEXT_DIM):
+        super().__init__()
+        self.proj = nn.Linear(text_dim, width)
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.proj(tokens), mask

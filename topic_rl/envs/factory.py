@@ -71,9 +71,15 @@ def make_parallel_env(
     """
     if num_workers <= 1:
         return make_env(task, suite, reset_seeds=reset_seeds, **kwargs)
-    fns = [
+    return ParallelEnv(num_workers, worker_env_fns(task, suite, num_workers, reset_seeds, **kwargs),
+                       mp_start_method="spawn")
+
+
+def worker_env_fns(task: TaskSpec, suite: Suite, num_workers: int,
+                   reset_seeds: list[int] | None = None, **kwargs) -> list:
+    """Picklable env constructors for ``num_workers`` workers, dealing ``reset_seeds`` out."""
+    return [
         functools.partial(_make_worker_env, task, suite,
                           {**kwargs, "reset_seeds": None if reset_seeds is None else reset_seeds[w::num_workers]})
         for w in range(num_workers)
     ]
-    return ParallelEnv(num_workers, fns, mp_start_method="spawn")

@@ -1,0 +1,78 @@
+import pytest
+import torch
+
+from topic_rl.data.generate import demo_entry
+from topic_rl.data.store import load_demos
+from topic_rl.fsail.evaluator import ChunkExecutor, EvalConfig, Evaluator
+
+
+class ScriptedReplay:
+    """Plays stored demos open loop: one query per episode returns the whole demo."""
+
+    def __init__(self, demos, horizon, action_dim):
+        self.chunks = []
+        for ep in range(int(demos["episode"].max()) + 1):
+            actions = demos["action"][demos["episode"] == ep]
+            chunk = torch.zeros(horizon, action_dim)
+            chunk[: len(actions)] = actions
+            self.chunks.append(chunk)
+        self.calls = 0
+
+    def __call__(self, td):
+        chunk = self.chunks[self.calls % len(self.chunks)]
+        self.calls += 1
+        return td.set("action_chunk", chunk.expand(td.shape[0], *chunk.shape).clone())
+
+
+def test_scripted_replay_succeeds_and_idle_fails(demo_cache, tiny_suite):
+    task = tiny_suite.task("PickCube")
+    demos = load_demos(demo_entry(task, demo_cache))
+    seeds = sorted(set(demos["seed"].tolist()))
+    evaluator = Evaluator(tiny_suite, EvalConfig(num_workers=1, progress=False))
+    replay = ScriptedReplay(demos, task.max_episode_steps, 7)
+    assert evaluator.run_episodes(replay, task, seeds).tolist() == [True, True]
+    assert replay.calls == 2  # one query per episode: the chunk covers the whole episode
+
+    def idle(td):
+        return td.set("action_chunk", torch.zeros(td.shape[0], 4, 7))
+
+    # two workers, three episodes: the arm holds still and never succeeds
+    evaluator = Evaluator(tiny_suite, EvalConfig(num_workers=2, progress=False))
+    short = tiny_suite.task("PushCube")
+    from dataclasses import replace
+    short = replace(short, max_episode_steps=8)
+    assert evaluator.run_episodes(idle, short, [10, 11, 12]).tolist() == [False, False, False]
+
+
+def test_evaluate_uses_disjoint_eval_seeds(tiny_suite):
+    evaluator = Evaluator(tiny_suite, EvalConfig(episodes=1, repeats=2))
+    task = tiny_suite.task("PushCube")
+    assert evaluator.seeds(task, 0) == [task.eval_seed]
+    assert evaluator.seeds(task, 1) == [task.eval_seed + 1]
+    assert not set(evaluator.seeds(task, 1)) & set(task.demo_seeds)
+    with pytest.raises(ValueError, match="run past its 2 evaluation seeds"):
+        evaluator.seeds(task, 2)
+
+
+def test_receding_horizon_and_ensembling():
+    from tensordict import TensorDict
+
+    calls = []
+
+    def policy(td):
+        calls.append(1)
+        k = float(len(calls))
+        return td.set("action_chunk", torch.arange(3.0).view(1, 3, 1).expand(2, 3, 1) + 10 * k)
+
+    td = TensorDict({}, batch_size=[2])
+    ex = ChunkExecutor(2, EvalConfig(steps_per_chunk=2))
+    acts = [ex.act(policy, td)[0, 0].item() for _ in range(3)]
+    assert acts == [10.0, 11.0, 20.0] and len(calls) == 2  # 2 actions per query
+    ex.reset(torch.tensor([True, False]))  # worker 0's episode ended
+    assert ex.act(policy, td)[:, 0].tolist() == [30.0, 21.0]  # only worker 0 takes the new chunk
+
+    calls.clear()
+    ens = ChunkExecutor(2, EvalConfig(temporal_ensemble=True, ensemble_decay=0.0))
+    first = ens.act(policy, td)[0, 0].item()  # only the newest prediction: 10
+    second = ens.act(policy, td)[0, 0].item()  # mean of 11 (made at t0) and 20 (at t1)
+    assert first == 10.0 and second == pytest.approx(15.5)

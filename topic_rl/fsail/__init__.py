@@ -1,0 +1,1 @@
+"""The FSAIL protocol: session stream, evaluator, metrics, reports, runner."""

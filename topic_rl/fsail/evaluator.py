@@ -1,0 +1,184 @@
+"""Roll a chunk-predicting policy out on suite tasks and measure ``success_once``.
+
+ManiSkill's evaluation conventions: fixed evaluation seeds disjoint from the demo seeds (the
+suite's ``eval_seed`` range, repeat ``r`` using the ``r``-th block of ``eval_episodes``
+seeds), the task's episode limit, and an episode counts as a success if it succeeds at any
+step (ManiSkill ends an episode at its first success). Episodes run on ``num_workers``
+processes at once (TorchRL ``ParallelEnv``), the policy's forward pass batched across them.
+
+Chunk execution (:class:`ChunkExecutor`): the policy predicts ``H`` actions; either the
+first ``steps_per_chunk`` of them are executed before the next query (receding horizon), or
+the policy is queried every step and the predictions made for the current step are averaged
+with ACT's exponential weights, oldest first (``temporal_ensemble``).
+
+Example:
+    >>> from topic_rl.fsail.evaluator import EvalConfig, Evaluator  # doctest: +SKIP
+    >>> evaluator = Evaluator(suite, EvalConfig(episodes=10, repeats=2))  # doctest: +SKIP
+    >>> result = evaluator.evaluate(policy, suite.base_tasks)  # doctest: +SKIP
+    >>> result["PickCube"]  # success rate of each repeat  # doctest: +SKIP
+    tensor([0.8000, 0.9000])
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import ParallelEnv, SerialEnv
+from tqdm import tqdm
+
+from topic_rl.envs.factory import worker_env_fns
+from topic_rl.envs.suite import Suite, TaskSpec
+
+
+@dataclass
+class EvalConfig:
+    """How to evaluate. ``None`` takes the suite task's own value."""
+
+    episodes: int | None = None
+    repeats: int | None = None
+    num_workers: int = 2
+    steps_per_chunk: int | None = None  # receding horizon: actions executed per query (None: H)
+    temporal_ensemble: bool = False
+    ensemble_decay: float = 0.01  # ACT's m in exp(-m * i)
+    action_key: str = "action_chunk"
+    progress: bool = True
+
+
+class ChunkExecutor:
+    """Turns ``[W, H, A]`` chunk predictions into one action per worker per step."""
+
+    def __init__(self, workers: int, cfg: EvalConfig):
+        self.cfg = cfg
+        self.workers = workers
+        self.queue: torch.Tensor | None = None  # receding horizon: [W, H, A] and position
+        self.pos = torch.zeros(workers, dtype=torch.long)
+        self.stride = 0
+        self.history: torch.Tensor | None = None  # ensembling: [W, H(age), H, A]
+        self.valid = torch.zeros(workers, 0, dtype=torch.bool)
+
+    def reset(self, workers: torch.Tensor) -> None:
+        """Forget the chunks of the workers whose episode just ended (bool mask ``[W]``)."""
+        self.pos[workers] = 10**9  # forces a query
+        if self.history is not None:
+            self.valid[workers] = False
+
+    def _query(self, policy, td: TensorDictBase) -> torch.Tensor:
+        with torch.no_grad():
+            return policy(td.clone(False))[self.cfg.action_key]
+
+    def act(self, policy, td: TensorDictBase) -> torch.Tensor:
+        """The action ``[W, A]`` each worker executes now."""
+        if self.cfg.temporal_ensemble:
+            return self._act_ensemble(policy, td)
+        need = torch.ones(self.workers, dtype=torch.bool) if self.queue is None else self.pos >= self.stride
+        if need.any():
+            chunk = self._query(policy, td)
+            if self.queue is None:
+                self.queue = chunk.clone()
+                self.stride = self.cfg.steps_per_chunk or chunk.shape[1]
+                if not 0 < self.stride <= chunk.shape[1]:
+                    raise ValueError(f"steps_per_chunk={self.stride} must be in [1, the policy's "
+                                     f"horizon {chunk.shape[1]}]")
+            self.queue[need] = chunk[need]
+            self.pos[need] = 0
+        action = self.queue[torch.arange(self.workers), self.pos]
+        self.pos += 1
+        return action
+
+    def _act_ensemble(self, policy, td: TensorDictBase) -> torch.Tensor:
+        chunk = self._query(policy, td)  # [W, H, A]
+        w, h, _ = chunk.shape
+        if self.history is None:
+            self.history = chunk.new_zeros(w, h, *chunk.shape[1:])
+            self.valid = torch.zeros(w, h, dtype=torch.bool)
+        # age 0 = the newest prediction; a prediction of age j covers now at its index j
+        self.history = torch.roll(self.history, 1, dims=1)
+        self.valid = torch.roll(self.valid, 1, dims=1)
+        self.history[:, 0], self.valid[:, 0] = chunk, True
+        ages = torch.arange(h)
+        now = self.history[:, ages, ages]  # [W, H(age), A]
+        # ACT weights exp(-m * i), i = 0 for the oldest prediction
+        weights = torch.exp(-self.cfg.ensemble_decay * (h - 1 - ages).float()).expand(w, h) * self.valid
+        return (now * weights.unsqueeze(-1)).sum(1) / weights.sum(1, keepdim=True)
+
+
+class Evaluator:
+    """Evaluate policies on a suite's tasks (see module docstring)."""
+
+    def __init__(self, suite: Suite, cfg: EvalConfig | None = None):
+        self.suite = suite
+        self.cfg = cfg or EvalConfig()
+
+    def seeds(self, task: TaskSpec, repeat: int) -> list[int]:
+        n = self.cfg.episodes or task.eval_episodes
+        start = task.eval_seed + repeat * n
+        if start + n > task.eval_seeds.stop:
+            raise ValueError(f"{self.suite.path}: task {task.name}: {n} episodes x repeat "
+                             f"{repeat} run past its {len(task.eval_seeds)} evaluation seeds")
+        return list(range(start, start + n))
+
+    def run_episodes(self, policy, task: TaskSpec, seeds: list[int]) -> torch.Tensor:
+        """``success_once`` (bool ``[len(seeds)]``, in seed order) of the policy on ``seeds``."""
+        workers = max(1, min(self.cfg.num_workers, len(seeds)))
+        fns = worker_env_fns(task, self.suite, workers, seeds)
+        env = (SerialEnv if workers == 1 else ParallelEnv)(workers, fns, **(
+            {} if workers == 1 else {"mp_start_method": "spawn"}))
+        results = torch.zeros(len(seeds), dtype=torch.bool)
+        # worker w plays seeds w, w + W, ...: its k-th episode is seed index w + k * W
+        episode = torch.zeros(workers, dtype=torch.long)
+        todo = torch.tensor([math.ceil((len(seeds) - w) / workers) for w in range(workers)])
+        active = todo > 0
+        succeeded = torch.zeros(workers, dtype=torch.bool)
+        executor = ChunkExecutor(workers, self.cfg)
+        bar = tqdm(total=len(seeds), desc=f"eval {task.name}", unit="ep",
+                   disable=not self.cfg.progress, leave=False)
+        try:
+            td = env.reset()
+            while active.any():
+                td.set("action", executor.act(policy, td))
+                td.set("_step", active.clone())
+                nxt = env.step(td).get("next")
+                succeeded |= nxt["success"].reshape(workers) & active
+                ended = nxt["done"].reshape(workers) & active
+                td = _carry(td, nxt, active)
+                if ended.any():
+                    for w in ended.nonzero().flatten().tolist():
+                        results[w + episode[w] * workers] = succeeded[w]
+                        episode[w] += 1
+                        bar.update(1)
+                    succeeded[ended] = False
+                    more = ended & (episode < todo)
+                    active &= ~(ended & ~more)
+                    if more.any():
+                        reset = env.reset(td.clone(False).set("_reset", more.unsqueeze(-1)))
+                        td[more] = reset[more]
+                    executor.reset(ended)
+        finally:
+            bar.close()
+            env.close()
+        return results
+
+    def evaluate(self, policy, tasks) -> TensorDict:
+        """Success rate per repeat for each task: ``{task name: [repeats]}``."""
+        out = {}
+        for task in tasks:
+            repeats = self.cfg.repeats or task.eval_repeats
+            out[task.name] = torch.stack([
+                self.run_episodes(policy, task, self.seeds(task, r)).float().mean()
+                for r in range(repeats)
+            ])
+        return TensorDict(out, batch_size=[])
+
+
+def _carry(td: TensorDictBase, nxt: TensorDictBase, active: torch.Tensor) -> TensorDictBase:
+    """The next root TensorDict: observations of the workers that stepped, the rest as they were."""
+    out = td.exclude("action", "_step")
+    keys = [k for k in out.keys(True, True) if k in nxt.keys(True, True)]
+    for key in keys:
+        value = out.get(key).clone()
+        value[active] = nxt.get(key)[active]
+        out.set(key, value)
+    return out

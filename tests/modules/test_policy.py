@@ -133,3 +133,21 @@ def test_policy_on_real_demo_batches_with_torchrl_bcloss(encoder, demo_cache, ti
         total().backward()
         opt.step()
     assert total().item() < 0.7 * first
+
+
+def test_normalization_fits_once_and_survives_state_dict(encoder):
+    tok = StateDictTokenizer(8, max_entry_dim=10)
+    tok.register_names(ENTRIES, encoder)
+    obs = _obs(64)
+    obs["agent", "qpos"] = obs["agent", "qpos"] * 5 + 3
+    assert tok.fit_normalization([obs]) == sorted({"agent qpos", "agent qvel", "extra tcp pose",
+                                                   "extra is grasped"})
+    i = tok.names["agent qpos"]
+    assert torch.allclose(tok.value_mean[i, :9], obs["agent", "qpos"].mean(0), atol=1e-5)
+    assert tok.fit_normalization([_obs(8)]) == []  # fitted entries keep their statistics
+    clone = StateDictTokenizer(8, max_entry_dim=10)
+    clone.load_state_dict(tok.state_dict())
+    assert clone.names == tok.names
+    a, _ = tok(obs)
+    b, _ = clone(obs)
+    assert torch.allclose(a, b)

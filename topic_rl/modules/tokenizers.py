@@ -54,6 +54,10 @@ class StateDictTokenizer(nn.Module):
         self.name_proj = nn.Linear(text_dim, width)
         self.names: dict[str, int] = {}
         self.register_buffer("name_table", torch.zeros(0, text_dim))
+        # per-entry value normalisation (zero mean, unit std), fitted once per entry name
+        self.register_buffer("value_mean", torch.zeros(0, max_entry_dim))
+        self.register_buffer("value_std", torch.ones(0, max_entry_dim))
+        self.register_buffer("value_fitted", torch.zeros(0, dtype=torch.bool))
 
     def register_names(self, keys: Iterable[tuple[str, ...] | str], encoder) -> None:
         """Embed entry names once (frozen); call for every new task's entries before use."""
@@ -65,6 +69,45 @@ class StateDictTokenizer(nn.Module):
         for n in new:
             self.names[n] = len(self.names)
         self.name_table = torch.cat([self.name_table, emb])
+        k = len(new)
+        self.value_mean = torch.cat([self.value_mean, self.value_mean.new_zeros(k, self.max_entry_dim)])
+        self.value_std = torch.cat([self.value_std, self.value_std.new_ones(k, self.max_entry_dim)])
+        self.value_fitted = torch.cat([self.value_fitted, self.value_fitted.new_zeros(k)])
+
+    @torch.no_grad()
+    def fit_normalization(self, observations: Iterable[TensorDictBase], min_std: float = 1e-2) -> list[str]:
+        """Per-entry mean/std from training observations, for entries not fitted before.
+
+        Entries fitted earlier (say, in the base session) keep their statistics, so later
+        sessions' few shots do not shift what the backbone learned on. Returns the names fitted.
+        """
+        values: dict[str, list[torch.Tensor]] = {}
+        for obs in observations:
+            for key in obs.keys(include_nested=True, leaves_only=True):
+                name = entry_name(key)
+                if name in self.names and not self.value_fitted[self.names[name]]:
+                    v = self._value(obs.get(key), obs.batch_dims, key)
+                    values.setdefault(name, []).append(v.reshape(-1, self.max_entry_dim))
+        for name, parts in values.items():
+            v = torch.cat(parts)
+            i = self.names[name]
+            self.value_mean[i] = v.mean(0)
+            self.value_std[i] = v.std(0, unbiased=False).clamp_min(min_std)
+            self.value_fitted[i] = True
+        return sorted(values)
+
+    def get_extra_state(self) -> dict:
+        return {"names": dict(self.names)}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.names = dict(state["names"])
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # the tables grow with the names registered: take the saved sizes
+        for name in ("name_table", "value_mean", "value_std", "value_fitted"):
+            if prefix + name in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _value(self, value: torch.Tensor, batch_dims: int, key) -> torch.Tensor:
         value = value.float().reshape(*value.shape[:batch_dims], -1)
@@ -85,7 +128,9 @@ class StateDictTokenizer(nn.Module):
                                "register_names(...) with this task's entries first")
             ids.append(self.names[name])
         values = torch.stack([self._value(observation.get(k), batch_dims, k) for k in keys], -2)
-        names = self.name_table[torch.tensor(ids, device=self.name_table.device)]
+        index = torch.tensor(ids, device=self.name_table.device)
+        values = (values - self.value_mean[index]) / self.value_std[index]
+        names = self.name_table[index]
         tokens = self.value_proj(values) + self.name_proj(names)
         mask = torch.ones(tokens.shape[:-1], dtype=torch.bool, device=tokens.device)
         return tokens, mask

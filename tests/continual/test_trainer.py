@@ -1,0 +1,46 @@
+import pytest
+import torch
+
+from topic_rl.continual.trainer import BCConfig, BCTrainer, CheckpointError
+from topic_rl.data.buffers import build_session_buffers
+from topic_rl.modules.policy import make_policy
+from topic_rl.modules.text import FrozenTextEncoder
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    return FrozenTextEncoder()
+
+
+def _policy(encoder, suite, entries, width=32):
+    torch.manual_seed(0)
+    return make_policy(suite.instructions, encoder, entries, action_dim=7, horizon=4, width=width, depth=1)
+
+
+def test_bc_reduces_loss_and_checkpoint_reloads(encoder, demo_cache, tiny_suite, tmp_path):
+    buffers = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=0, root=demo_cache)
+    part = buffers.partition(0)
+    sample = part.sample(8)
+    entries = {k for td in sample.tensordicts for k in td["observation"].keys(True, True)}
+    policy = _policy(encoder, tiny_suite, entries)
+    policy.module[2].module.fit_normalization(
+        [part.task_buffer(t)[:]["observation"] for t in part.task_names])
+    ckpt = tmp_path / "bc.pt"
+    trainer = BCTrainer(policy, BCConfig(steps=150, batch_size=32, lr=1e-3, warmup_steps=10,
+                                         checkpoint_every=50, progress=False), checkpoint=ckpt)
+    probe = part.sample(32)
+    before = trainer.batch_loss(probe).item()
+    out = trainer.fit(part)
+    after = trainer.batch_loss(probe).item()
+    assert after < 0.6 * before, (before, after)
+    assert out["samples_per_s"] > 0 and ckpt.is_file()
+
+    reloaded = _policy(encoder, tiny_suite, entries)
+    again = BCTrainer(reloaded, BCConfig(steps=150, progress=False), checkpoint=ckpt)
+    assert again.step == 150
+    td = probe.tensordicts[0].clone()
+    assert torch.equal(policy(td.clone())["action_chunk"], reloaded(td.clone())["action_chunk"])
+
+    wider = _policy(encoder, tiny_suite, entries, width=48)
+    with pytest.raises(CheckpointError, match="does not fit this policy"):
+        BCTrainer(wider, BCConfig(progress=False), checkpoint=ckpt)

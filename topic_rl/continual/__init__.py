@@ -1,0 +1,1 @@
+"""Continual-learning strategies (one interface), the BC trainer, CES."""

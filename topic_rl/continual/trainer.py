@@ -1,0 +1,142 @@
+"""Behaviour cloning on a session partition: torchrl ``BCLoss``, AdamW, warm-up + cosine.
+
+Batches come from :class:`~topic_rl.data.buffers.SessionPartition` (task-balanced lazy stacks
+``[tasks, per_task]``). Tasks have different state entries, so the loss is the mean over the
+tasks' sub-batches, each a forward pass of its own. Checkpoints (atomic) hold the policy,
+the optimiser, the scheduler, the step and torch's RNG state; a run resumed from one goes on
+from that step with the same weights and optimiser state (batches are drawn by the replay
+buffers' own generator, which the checkpoint does not hold).
+
+Example:
+    >>> from topic_rl.continual.trainer import BCConfig, BCTrainer  # doctest: +SKIP
+    >>> trainer = BCTrainer(policy, BCConfig(steps=2000, batch_size=256))  # doctest: +SKIP
+    >>> trainer.fit(buffers.partition(0))  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+from torchrl.objectives import BCLoss
+from tqdm import tqdm
+
+from topic_rl.modules.policy import ACTION_KEY
+
+
+@dataclass
+class BCConfig:
+    steps: int = 2000
+    batch_size: int = 256
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    loss_function: str = "l1"
+    checkpoint_every: int = 500
+    log_every: int = 50
+    progress: bool = True
+
+
+def make_bc_loss(policy: nn.Module, loss_function: str = "l1") -> BCLoss:
+    """torchrl's ``BCLoss`` on action chunks, padded steps excluded."""
+    loss = BCLoss(policy, loss_function=loss_function)
+    loss.set_keys(action=ACTION_KEY, pad_mask="action_is_pad")
+    return loss
+
+
+def warmup_cosine(warmup: int, total: int):
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / max(1, warmup)
+        progress = (step - warmup) / max(1, total - warmup)
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+    return factor
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that does not fit the policy or optimiser it is loaded into."""
+
+
+class BCTrainer:
+    """Train ``params`` (default: every trainable parameter) of ``policy`` by BC."""
+
+    def __init__(self, policy: nn.Module, cfg: BCConfig, params=None, logger=None,
+                 checkpoint: str | Path | None = None):
+        self.policy, self.cfg, self.logger = policy, cfg, logger
+        self.loss = make_bc_loss(policy, cfg.loss_function)
+        params = [p for p in (params if params is not None else policy.parameters()) if p.requires_grad]
+        self.optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.optim, warmup_cosine(cfg.warmup_steps, cfg.steps))
+        self.step = 0
+        self.checkpoint = Path(checkpoint) if checkpoint else None
+        if self.checkpoint is not None and self.checkpoint.is_file():
+            self.load(self.checkpoint)
+
+    def batch_loss(self, batch) -> torch.Tensor:
+        parts = batch.tensordicts if hasattr(batch, "tensordicts") else [batch]
+        return sum(self.loss(td)["loss_bc"] for td in parts) / len(parts)
+
+    def fit(self, partition) -> dict:
+        """Train until ``cfg.steps``; returns the last loss and the throughput."""
+        self.policy.train()
+        bar = tqdm(total=self.cfg.steps, initial=self.step, desc="bc", disable=not self.cfg.progress)
+        t0, samples, last = time.perf_counter(), 0, float("nan")
+        while self.step < self.cfg.steps:
+            batch = partition.sample(self.cfg.batch_size)
+            loss = self.batch_loss(batch)
+            self.optim.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.cfg.grad_clip:
+                nn.utils.clip_grad_norm_([p for g in self.optim.param_groups for p in g["params"]],
+                                         self.cfg.grad_clip)
+            self.optim.step()
+            self.sched.step()
+            self.step += 1
+            samples += batch.numel()
+            last = loss.item()
+            rate = samples / (time.perf_counter() - t0)
+            bar.update(1)
+            bar.set_postfix(loss=f"{last:.4f}", samples_s=f"{rate:.0f}")
+            if self.logger is not None and self.step % self.cfg.log_every == 0:
+                self.logger.log_scalar("train/loss_bc", last, step=self.step)
+                self.logger.log_scalar("train/samples_per_s", rate, step=self.step)
+            if self.checkpoint is not None and (self.step % self.cfg.checkpoint_every == 0
+                                                or self.step == self.cfg.steps):
+                self.save(self.checkpoint)
+        bar.close()
+        self.policy.eval()
+        return {"loss_bc": last, "samples_per_s": samples / max(time.perf_counter() - t0, 1e-9)}
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        return {"policy": self.policy.state_dict(), "optim": self.optim.state_dict(),
+                "sched": self.sched.state_dict(), "step": self.step, "config": asdict(self.cfg),
+                "rng": torch.get_rng_state()}
+
+    def save(self, path: str | Path) -> None:
+        """Atomic: a checkpoint is either the old one or the new one, never half-written."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)
+
+    def load(self, path: str | Path) -> None:
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)
+            self.policy.load_state_dict(state["policy"])
+            self.optim.load_state_dict(state["optim"])
+        except (RuntimeError, KeyError, ValueError, EOFError) as err:
+            raise CheckpointError(
+                f"{path}: does not fit this policy/optimiser ({str(err).splitlines()[0]}); "
+                "it was written by another model configuration: delete it or point to another"
+            ) from None
+        self.sched.load_state_dict(state["sched"])
+        self.step = int(state["step"])
+        torch.set_rng_state(state["rng"])

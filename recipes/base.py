@@ -1,0 +1,75 @@
+"""Base session: train the multi-task policy on a suite's base tasks and evaluate it.
+
+    python recipes/base.py suite=mini
+    python recipes/base.py suite=fsail15 train.steps=20000 eval.repeats=5
+
+Writes ``results.json`` (per-task success per repeat, mean and std) and ``policy.pt`` to the
+run folder (``outputs/base/<suite>/seed<seed>``); a rerun resumes training from its
+checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import fields
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from utils import make_base_policy, make_logger, make_suite  # noqa: E402
+
+import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
+
+
+@hydra.main(config_path="config", config_name="base", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from topic_rl.continual.trainer import BCConfig, BCTrainer
+    from topic_rl.data.buffers import build_session_buffers
+    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    torch.set_num_threads(1)
+    out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    suite = make_suite(cfg.suite)
+    buffers = build_session_buffers(suite, shots=max(suite.shots), horizon=cfg.policy.horizon,
+                                    seed=cfg.seed)
+    base = buffers.partition(0)
+    policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
+    logger = make_logger(cfg, out, f"base-{suite.name}-seed{cfg.seed}")
+    bc = BCConfig(**{f.name: cfg.train[f.name] for f in fields(BCConfig) if f.name in cfg.train})
+    t0 = time.time()
+    trainer = BCTrainer(policy, bc, logger=logger, checkpoint=out / "policy.pt")
+    train_stats = trainer.fit(base)
+    train_s = time.time() - t0
+
+    t0 = time.time()
+    evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval)))
+    result = evaluator.evaluate(policy, suite.base_tasks)
+    eval_s = time.time() - t0
+    per_task = {k: {"per_repeat": v.tolist(), "mean": v.mean().item(),
+                    "std": v.std(unbiased=False).item()} for k, v in result.items()}
+    mean = sum(t["mean"] for t in per_task.values()) / len(per_task)
+    report = {"suite": suite.name, "seed": cfg.seed, "mean_success": mean, "tasks": per_task,
+              "train": {**train_stats, "steps": trainer.step, "seconds": train_s},
+              "eval_seconds": eval_s, "config": OmegaConf.to_container(cfg)}
+    (out / "results.json").write_text(json.dumps(report, indent=1))
+    if logger is not None:
+        logger.log_scalar("eval/mean_success", mean, step=trainer.step)
+        for k, v in per_task.items():
+            logger.log_scalar(f"eval/{k}", v["mean"], step=trainer.step)
+    print("| task | success (mean ± std over repeats) |\n| --- | --- |")
+    for k, v in per_task.items():
+        print(f"| {k} | {v['mean']:.2f} ± {v['std']:.2f} |")
+    print(f"| **mean** | **{mean:.2f}** |")
+    print(f"train {train_s:.0f} s ({train_stats['samples_per_s']:.0f} samples/s), eval {eval_s:.0f} s; "
+          f"{out / 'results.json'}")
+
+
+if __name__ == "__main__":
+    main()

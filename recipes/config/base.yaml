@@ -1,0 +1,35 @@
+# Base session: train the multi-task policy on a suite's base tasks, then evaluate it.
+#   python recipes/base.py suite=mini
+#   python recipes/base.py suite=fsail15 train.steps=20000
+suite: mini              # envs/<suite>.yaml
+seed: 0
+policy:
+  width: 128
+  depth: 3
+  heads: 4
+  horizon: 8             # H: actions predicted per query
+  max_tokens: 16         # m: language tokens per instruction
+  max_entry_dim: 32
+train:
+  steps: 2000
+  batch_size: 256
+  lr: 3.0e-4
+  weight_decay: 1.0e-4
+  warmup_steps: 100
+  grad_clip: 1.0
+  loss_function: l1
+  checkpoint_every: 500
+eval:
+  episodes: null         # null: the suite's eval_episodes
+  repeats: null          # null: the suite's eval_repeats
+  num_workers: 2
+  steps_per_chunk: 4
+  temporal_ensemble: false
+logger:
+  backend: wandb         # wandb (offline unless WANDB_API_KEY is set) | csv | ""
+  project: topic-rl
+hydra:
+  run:
+    dir: outputs/base/${suite}/seed${seed}
+  job:
+    chdir: false

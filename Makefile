@@ -21,4 +21,4 @@ demos-full: setup
 	$(PY) tools/make_demos.py --suite envs/fsail15.yaml
 
 lint: setup
-	$(PY) -m ruff check topic_rl tools tests
+	$(PY) -m ruff check topic_rl tools tests recipes

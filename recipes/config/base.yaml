@@ -24,7 +24,7 @@ eval:
   repeats: null          # null: the suite's eval_repeats
   num_workers: 2
   steps_per_chunk: 4
-  temporal_ensemble: false
+  temporal_ensemble: true   # measured better than 4-step receding horizon on mini (BENCHMARKS.md)
 logger:
   backend: wandb         # wandb (offline unless WANDB_API_KEY is set) | csv | ""
   project: topic-rl

@@ -21,7 +21,7 @@ def make_suite(name: str):
 
 def make_base_policy(cfg, suite, partition, encoder):
     """The plain policy, its state tokenizer registered and normalised on ``partition``."""
-    from topic_rl.modules.policy import make_policy
+    from topic_rl.modules.policy import make_policy, state_tokenizer
 
     sample = partition.sample(len(partition.task_names))
     entries = {k for td in sample.tensordicts for k in td["observation"].keys(True, True)}
@@ -30,7 +30,7 @@ def make_base_policy(cfg, suite, partition, encoder):
                          sample.tensordicts[0]["action"].shape[-1], horizon=cfg.policy.horizon,
                          width=cfg.policy.width, depth=cfg.policy.depth, heads=cfg.policy.heads,
                          max_tokens=cfg.policy.max_tokens, max_entry_dim=cfg.policy.max_entry_dim)
-    tokenizer = policy.module[2].module
+    tokenizer = state_tokenizer(policy)
     tokenizer.fit_normalization(partition.task_buffer(t)[:]["observation"] for t in partition.task_names)
     return policy
 

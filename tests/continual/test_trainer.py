@@ -3,7 +3,7 @@ import torch
 
 from topic_rl.continual.trainer import BCConfig, BCTrainer, CheckpointError
 from topic_rl.data.buffers import build_session_buffers
-from topic_rl.modules.policy import make_policy
+from topic_rl.modules.policy import make_policy, state_tokenizer
 from topic_rl.modules.text import FrozenTextEncoder
 
 
@@ -23,7 +23,7 @@ def test_bc_reduces_loss_and_checkpoint_reloads(encoder, demo_cache, tiny_suite,
     sample = part.sample(8)
     entries = {k for td in sample.tensordicts for k in td["observation"].keys(True, True)}
     policy = _policy(encoder, tiny_suite, entries)
-    policy.module[2].module.fit_normalization(
+    state_tokenizer(policy).fit_normalization(
         [part.task_buffer(t)[:]["observation"] for t in part.task_names])
     ckpt = tmp_path / "bc.pt"
     trainer = BCTrainer(policy, BCConfig(steps=150, batch_size=32, lr=1e-3, warmup_steps=10,

@@ -4,7 +4,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from topic_rl.modules.heads import ChunkActionHead
-from topic_rl.modules.policy import backbone, make_policy, policy_weights
+from topic_rl.modules.policy import backbone, make_policy, policy_weights, state_tokenizer
 from topic_rl.modules.text import FrozenTextEncoder
 from topic_rl.modules.tokenizers import StateDictTokenizer
 from topic_rl.modules.transformer import MultiViewTransformer
@@ -49,7 +49,7 @@ def test_instruction_changes_action(policy):
 
 
 def test_new_task_entries_need_no_new_parameters(encoder, policy):
-    tokenizer = policy.module[2].module
+    tokenizer = state_tokenizer(policy)
     before = sum(p.numel() for p in tokenizer.parameters())
     tokenizer.register_names([("extra", "peg_pose")], encoder)
     obs = _obs().set(("extra", "peg_pose"), torch.randn(4, 7))

@@ -73,3 +73,11 @@ def backbone(policy: TensorDictSequential) -> nn.ModuleList:
 def policy_weights(policy: TensorDictSequential) -> nn.Module:
     """W: the action head."""
     return policy.module[-1]
+
+
+def state_tokenizer(policy: TensorDictSequential) -> StateDictTokenizer:
+    """The policy's state-dict tokenizer (to register new entry names or fit normalisation)."""
+    for module in policy.module:
+        if isinstance(module.module, StateDictTokenizer):
+            return module.module
+    raise ValueError("this policy has no StateDictTokenizer")

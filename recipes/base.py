@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import fields
 from pathlib import Path
 
 import hydra
@@ -22,14 +21,14 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from utils import make_base_policy, make_logger, make_suite  # noqa: E402
+from utils import bc_config, make_base_policy, make_logger, make_suite  # noqa: E402
 
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 
 
 @hydra.main(config_path="config", config_name="base", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from topic_rl.continual.trainer import BCConfig, BCTrainer
+    from topic_rl.continual.trainer import BCTrainer
     from topic_rl.data.buffers import build_session_buffers
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
     from topic_rl.modules.text import FrozenTextEncoder
@@ -42,7 +41,7 @@ def main(cfg: DictConfig) -> None:
     base = buffers.partition(0)
     policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
     logger = make_logger(cfg, out, f"base-{suite.name}-seed{cfg.seed}")
-    bc = BCConfig(**{f.name: cfg.train[f.name] for f in fields(BCConfig) if f.name in cfg.train})
+    bc = bc_config(cfg.train)
     t0 = time.time()
     trainer = BCTrainer(policy, bc, logger=logger, checkpoint=out / "policy.pt")
     train_stats = trainer.fit(base)

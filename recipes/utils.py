@@ -19,20 +19,48 @@ def make_suite(name: str):
     return load_suite(path)
 
 
+def make_cfg_policy(cfg, suite, encoder, state_entries=()):
+    """The plain policy of ``cfg.policy`` (state entries may be registered later, per session)."""
+    from topic_rl.modules.policy import make_policy
+
+    if not suite.action_dim:
+        raise ValueError(f"{suite.path}: the recipes need the suite's shared `action_dim`")
+    torch.manual_seed(cfg.seed)
+    return make_policy(suite.instructions, encoder, state_entries, action_dim=suite.action_dim,
+                       horizon=cfg.policy.horizon, width=cfg.policy.width, depth=cfg.policy.depth,
+                       heads=cfg.policy.heads, max_tokens=cfg.policy.max_tokens,
+                       max_entry_dim=cfg.policy.max_entry_dim, obs_noise=cfg.policy.get("obs_noise", 0.0))
+
+
 def make_base_policy(cfg, suite, partition, encoder):
     """The plain policy, its state tokenizer registered and normalised on ``partition``."""
-    from topic_rl.modules.policy import make_policy, state_tokenizer
+    from topic_rl.modules.policy import state_tokenizer
 
-    sample = partition.sample(len(partition.task_names))
-    entries = {k for td in sample.tensordicts for k in td["observation"].keys(True, True)}
-    torch.manual_seed(cfg.seed)
-    policy = make_policy(suite.instructions, encoder, entries, action_dim=suite.action_dim or
-                         sample.tensordicts[0]["action"].shape[-1], horizon=cfg.policy.horizon,
-                         width=cfg.policy.width, depth=cfg.policy.depth, heads=cfg.policy.heads,
-                         max_tokens=cfg.policy.max_tokens, max_entry_dim=cfg.policy.max_entry_dim)
-    tokenizer = state_tokenizer(policy)
-    tokenizer.fit_normalization(partition.task_buffer(t)[:]["observation"] for t in partition.task_names)
+    obs = [partition.task_buffer(t)[:]["observation"] for t in partition.task_names]
+    policy = make_cfg_policy(cfg, suite, encoder, {k for o in obs for k in o.keys(True, True)})
+    state_tokenizer(policy).fit_normalization(obs)
     return policy
+
+
+def bc_config(section):
+    """A :class:`~topic_rl.continual.trainer.BCConfig` from a config section."""
+    from dataclasses import fields
+
+    from topic_rl.continual.trainer import BCConfig
+
+    return BCConfig(**{f.name: section[f.name] for f in fields(BCConfig) if f.name in section})
+
+
+def config_hash(*parts) -> str:
+    """Short stable hash of config sections (names the shared base-session folder)."""
+    import hashlib
+    import json
+
+    from omegaconf import OmegaConf
+
+    blob = json.dumps([OmegaConf.to_container(p, resolve=True) if hasattr(p, "keys") else p
+                       for p in parts], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:10]
 
 
 def make_logger(cfg, out_dir: Path, name: str):

@@ -1,1 +1,28 @@
-"""Continual-learning strategies (one interface), the BC trainer, CES."""
+"""Continual-learning strategies (one interface), the BC trainer.
+
+Example:
+    >>> from topic_rl.continual import STRATEGIES
+    >>> sorted(STRATEGIES)
+    ['ewc', 'finetune', 'joint', 'replay', 'sprompts']
+"""
+
+from topic_rl.continual.base import Finetune, MixedSource, Strategy
+from topic_rl.continual.ewc import EWC
+from topic_rl.continual.joint import Joint
+from topic_rl.continual.replay import Replay
+from topic_rl.continual.sprompts import SPrompts
+
+STRATEGIES: dict[str, type[Strategy]] = {
+    cls.name: cls for cls in (Finetune, Replay, EWC, SPrompts, Joint)
+}
+
+
+def make_strategy(name: str, policy, encoder, **kwargs) -> Strategy:
+    """The strategy called ``name`` (one of :data:`STRATEGIES`)."""
+    if name not in STRATEGIES:
+        raise ValueError(f"unknown method {name!r}; choose one of {sorted(STRATEGIES)}")
+    return STRATEGIES[name](policy, encoder, **kwargs)
+
+
+__all__ = ["EWC", "Finetune", "Joint", "MixedSource", "Replay", "SPrompts", "STRATEGIES", "Strategy",
+           "make_strategy"]

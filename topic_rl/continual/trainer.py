@@ -50,6 +50,12 @@ def make_bc_loss(policy: nn.Module, loss_function: str = "l1") -> BCLoss:
     return loss
 
 
+def batch_bc_loss(loss: BCLoss, batch) -> torch.Tensor:
+    """Mean BC loss over a batch's task sub-batches (a lazy stack) or one plain batch."""
+    parts = batch.tensordicts if hasattr(batch, "tensordicts") else [batch]
+    return sum(loss(td)["loss_bc"] for td in parts) / len(parts)
+
+
 def warmup_cosine(warmup: int, total: int):
     def factor(step: int) -> float:
         if step < warmup:
@@ -64,11 +70,19 @@ class CheckpointError(RuntimeError):
 
 
 class BCTrainer:
-    """Train ``params`` (default: every trainable parameter) of ``policy`` by BC."""
+    """Train ``params`` (default: every trainable parameter) of ``policy`` by BC.
+
+    ``penalties`` are extra ``LossModule``s (e.g. :class:`~topic_rl.objectives.EWCLoss`)
+    whose ``loss_*`` entries are added to the BC loss; ``log_prefix`` names the logged
+    scalars (``train/...``, or ``session3/train/...``).
+    """
 
     def __init__(self, policy: nn.Module, cfg: BCConfig, params=None, logger=None,
-                 checkpoint: str | Path | None = None):
+                 checkpoint: str | Path | None = None, penalties=(), log_prefix: str = "train",
+                 log_step_offset: int = 0):
         self.policy, self.cfg, self.logger = policy, cfg, logger
+        self.penalties = list(penalties)
+        self.log_prefix, self.log_step_offset = log_prefix, log_step_offset
         self.loss = make_bc_loss(policy, cfg.loss_function)
         params = [p for p in (params if params is not None else policy.parameters()) if p.requires_grad]
         self.optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -79,8 +93,11 @@ class BCTrainer:
             self.load(self.checkpoint)
 
     def batch_loss(self, batch) -> torch.Tensor:
-        parts = batch.tensordicts if hasattr(batch, "tensordicts") else [batch]
-        return sum(self.loss(td)["loss_bc"] for td in parts) / len(parts)
+        loss = batch_bc_loss(self.loss, batch)
+        for penalty in self.penalties:
+            out = penalty(batch)
+            loss = loss + sum(v for k, v in out.items() if k.startswith("loss_"))
+        return loss
 
     def fit(self, partition) -> dict:
         """Train until ``cfg.steps``; returns the last loss and the throughput."""
@@ -104,14 +121,15 @@ class BCTrainer:
             bar.update(1)
             bar.set_postfix(loss=f"{last:.4f}", samples_s=f"{rate:.0f}")
             if self.logger is not None and self.step % self.cfg.log_every == 0:
-                self.logger.log_scalar("train/loss_bc", last, step=self.step)
-                self.logger.log_scalar("train/samples_per_s", rate, step=self.step)
+                step = self.log_step_offset + self.step
+                self.logger.log_scalar(f"{self.log_prefix}/loss", last, step=step)
+                self.logger.log_scalar(f"{self.log_prefix}/samples_per_s", rate, step=step)
             if self.checkpoint is not None and (self.step % self.cfg.checkpoint_every == 0
                                                 or self.step == self.cfg.steps):
                 self.save(self.checkpoint)
         bar.close()
         self.policy.eval()
-        return {"loss_bc": last, "samples_per_s": samples / max(time.perf_counter() - t0, 1e-9)}
+        return {"loss": last, "samples_per_s": samples / max(time.perf_counter() - t0, 1e-9)}
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:

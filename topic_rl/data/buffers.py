@@ -173,10 +173,12 @@ class SessionReplayBuffers:
         self._partitions: dict[int, SessionPartition] = {}
 
     def add_session(self, session: int, demos: dict[str, TensorDictBase],
-                    instructions: dict[str, int]) -> SessionPartition:
+                    instructions: dict[str, int], generator: torch.Generator | None = None
+                    ) -> SessionPartition:
         """Make session ``session``'s partition from ``{task name: demo TensorDict}``.
 
-        ``instructions`` maps each task to its instruction index in the suite's table.
+        ``instructions`` maps each task to its instruction index in the suite's table;
+        ``generator`` (default: the shared one) draws this partition's batches.
         """
         if session in self._partitions:
             raise ValueError(f"session {session} already has a partition")
@@ -185,7 +187,8 @@ class SessionReplayBuffers:
             raise KeyError(f"session {session}: no instruction index for task(s) {missing}")
         tasks = {
             name: TaskReplayBuffer(td, horizon=self.horizon, instruction=instructions[name],
-                                   action_dim=self.action_dim, name=name, generator=self._generator)
+                                   action_dim=self.action_dim, name=name,
+                                   generator=generator or self._generator)
             for name, td in demos.items()
         }
         part = SessionPartition(session, tasks)
@@ -233,9 +236,19 @@ def draw_shots(pool_size: int, shots: int, seed: int, session: int) -> list[int]
     return sorted(torch.randperm(pool_size, generator=gen)[:shots].tolist())
 
 
-def build_session_buffers(suite, shots: int, *, horizon: int = 8, seed: int = 0,
-                          root=None) -> SessionReplayBuffers:
-    """Session 0 = every base task's demos; session t = incremental task t with ``shots`` demos.
+def session_tasks(suite, session: int) -> list:
+    """The suite tasks session ``session`` introduces: all base tasks for 0, else one new task."""
+    if session == 0:
+        return list(suite.base_tasks)
+    if not 0 < session <= len(suite.incremental_tasks):
+        raise IndexError(f"{suite.path}: session {session} does not exist (sessions 0.."
+                         f"{len(suite.incremental_tasks)})")
+    return [suite.incremental_tasks[session - 1]]
+
+
+def session_demos(suite, session: int, shots: int, *, seed: int = 0, root=None
+                  ) -> dict[str, TensorDictBase]:
+    """``{task name: demos}`` of one session: full demos in session 0, ``shots`` drawn ones later.
 
     Demos come from the cache (``tools/make_demos.py``); missing ones raise
     :class:`~topic_rl.data.store.DemoCacheError` with the command that makes them.
@@ -244,12 +257,25 @@ def build_session_buffers(suite, shots: int, *, horizon: int = 8, seed: int = 0,
     from topic_rl.data.store import load_demos
 
     hint = f"run `python tools/make_demos.py --suite {suite.path}` first"
+    out = {}
+    for task in session_tasks(suite, session):
+        demos = load_demos(demo_entry(task, root), regenerate_hint=hint)
+        if session > 0:
+            demos = select_episodes(demos, draw_shots(task.num_demos, shots, seed, session))
+        out[task.name] = demos
+    return out
+
+
+def build_session_buffers(suite, shots: int, *, horizon: int = 8, seed: int = 0,
+                          root=None) -> SessionReplayBuffers:
+    """Every session's partition at once (session 0 = base tasks, t = incremental task t).
+
+    For the FSAIL protocol itself use :class:`topic_rl.fsail.FSAILStream`, which builds one
+    session at a time and locks the earlier ones.
+    """
     buffers = SessionReplayBuffers(horizon=horizon, action_dim=suite.action_dim, seed=seed)
-    base = {t.name: load_demos(demo_entry(t, root), regenerate_hint=hint) for t in suite.base_tasks}
-    buffers.add_session(0, base, {t.name: t.instruction_id for t in suite.base_tasks})
-    for s, task in enumerate(suite.incremental_tasks, start=1):
-        pool = load_demos(demo_entry(task, root), regenerate_hint=hint)
-        chosen = draw_shots(task.num_demos, shots, seed, s)
-        buffers.add_session(s, {task.name: select_episodes(pool, chosen)},
-                            {task.name: task.instruction_id})
+    for s in range(len(suite.incremental_tasks) + 1):
+        tasks = session_tasks(suite, s)
+        buffers.add_session(s, session_demos(suite, s, shots, seed=seed, root=root),
+                            {t.name: t.instruction_id for t in tasks})
     return buffers

@@ -42,11 +42,12 @@ def make_policy(
     heads: int = 4,
     max_tokens: int = 16,
     max_entry_dim: int = 32,
+    obs_noise: float = 0.0,
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
     (written by a prompt module placed before the MVTE); ``None`` is the plain policy."""
-    tokenizer = StateDictTokenizer(width, max_entry_dim)
+    tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise)
     tokenizer.register_names(state_entries, encoder)
     mvte_in = [("language", "tokens"), ("language", "mask"), ("obs_tokens", "tokens"),
                ("obs_tokens", "mask")] + ([prompt_key] if prompt_key is not None else [])
@@ -65,6 +66,19 @@ def make_policy(
     )
 
 
+def with_prompts(policy: TensorDictSequential, prompt_modules: Sequence[TensorDictModule],
+                 prompt_key="prompts", head: nn.Module | None = None) -> TensorDictSequential:
+    """The same policy (shared parameters) with prompt tokens in the MVTE's prompt slot.
+
+    ``prompt_modules`` write ``prompt_key`` (``[*B, n, C]``) from the batch; ``head`` (a
+    ``TensorDictModule``, default: the policy's own) replaces the action head.
+    """
+    *front, mvte, own_head = list(policy.module)
+    mvte = TensorDictModule(mvte.module, in_keys=list(mvte.in_keys) + [prompt_key],
+                            out_keys=list(mvte.out_keys))
+    return TensorDictSequential(*front, *prompt_modules, mvte, head if head is not None else own_head)
+
+
 def backbone(policy: TensorDictSequential) -> nn.ModuleList:
     """R: every module of the policy but the action head."""
     return nn.ModuleList(list(policy.module)[:-1])
@@ -73,6 +87,14 @@ def backbone(policy: TensorDictSequential) -> nn.ModuleList:
 def policy_weights(policy: TensorDictSequential) -> nn.Module:
     """W: the action head."""
     return policy.module[-1]
+
+
+def policy_width(policy: TensorDictSequential) -> int:
+    """Token width C of the policy's MVTE."""
+    for module in policy.module:
+        if isinstance(module.module, MultiViewTransformer):
+            return module.module.segment.shape[-1]
+    raise ValueError("this policy has no MultiViewTransformer")
 
 
 def state_tokenizer(policy: TensorDictSequential) -> StateDictTokenizer:

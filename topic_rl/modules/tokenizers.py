@@ -45,11 +45,15 @@ class StateDictTokenizer(nn.Module):
         width: token width C.
         max_entry_dim: values are zero-padded to this many numbers (an entry wider raises).
         text_dim: width of the frozen name embeddings.
+        obs_noise: std of Gaussian noise added to the normalised values in training mode
+            only (a regulariser against compounding errors in closed loop); 0 disables it.
     """
 
-    def __init__(self, width: int, max_entry_dim: int = 32, text_dim: int = TEXT_DIM):
+    def __init__(self, width: int, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
+                 obs_noise: float = 0.0):
         super().__init__()
         self.max_entry_dim = max_entry_dim
+        self.obs_noise = obs_noise
         self.value_proj = nn.Linear(max_entry_dim, width)
         self.name_proj = nn.Linear(text_dim, width)
         self.names: dict[str, int] = {}
@@ -130,6 +134,8 @@ class StateDictTokenizer(nn.Module):
         values = torch.stack([self._value(observation.get(k), batch_dims, k) for k in keys], -2)
         index = torch.tensor(ids, device=self.name_table.device)
         values = (values - self.value_mean[index]) / self.value_std[index]
+        if self.training and self.obs_noise > 0:
+            values = values + self.obs_noise * torch.randn_like(values)
         names = self.name_table[index]
         tokens = self.value_proj(values) + self.name_proj(names)
         mask = torch.ones(tokens.shape[:-1], dtype=torch.bool, device=tokens.device)

@@ -1,0 +1,54 @@
+# One FSAIL run: a method through sessions 0..T of a suite, evaluated after every session.
+#   python recipes/fsail.py method=replay suite=mini shots=1 seed=0
+# The per-method recipes (recipes/finetune.py, replay.py, ...) are this with `method` set;
+# recipes/grid.py runs methods x shots x seeds and writes the comparison report.
+defaults:
+  - method: finetune
+  - _self_
+suite: mini              # envs/<suite>.yaml, or a path
+shots: 1                 # demos per incremental task
+seed: 0                  # training seed: shots drawn, batches, initialisation
+out_root: outputs/fsail/${suite}
+policy:
+  width: 128
+  depth: 3
+  heads: 4
+  horizon: 8
+  max_tokens: 16
+  max_entry_dim: 32
+  obs_noise: 0.0
+train:                   # the base session (shared by every method with the same settings)
+  steps: 2000
+  batch_size: 256
+  lr: 3.0e-4
+  weight_decay: 1.0e-4
+  warmup_steps: 100
+  grad_clip: 1.0
+  loss_function: l1
+  checkpoint_every: 500
+session:                 # every incremental session
+  steps: 300
+  batch_size: 64
+  lr: 3.0e-4
+  weight_decay: 1.0e-4
+  warmup_steps: 20
+  grad_clip: 1.0
+  loss_function: l1
+  checkpoint_every: 100000
+eval:
+  episodes: null         # null: the suite's eval_episodes
+  repeats: null          # null: the suite's eval_repeats
+  num_workers: 2
+  steps_per_chunk: 4
+  temporal_ensemble: true
+logger:
+  backend: wandb         # wandb (offline unless WANDB_API_KEY is set) | csv | ""
+  project: topic-rl
+hydra:
+  run:
+    dir: ${out_root}/${method.name}/${shots}shot/seed${seed}
+  sweep:
+    dir: ${out_root}
+    subdir: ${method.name}/${shots}shot/seed${seed}
+  job:
+    chdir: false

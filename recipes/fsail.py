@@ -1,0 +1,68 @@
+"""One FSAIL run: a continual-learning method through every session of a suite.
+
+    python recipes/fsail.py method=finetune suite=mini shots=1 seed=0
+    python recipes/fsail.py method=replay suite=fsail15 shots=5 seed=2 eval.repeats=5
+
+Writes ``results.json`` (accuracy matrix, metrics, config, versions, wall times) and a
+checkpoint after every session to ``<out_root>/<method>/<shots>shot/seed<seed>``; a rerun
+resumes at the first unfinished session. The base session is trained once per (suite, seed,
+policy and base-training settings) in ``<out_root>/base/`` and shared by every method.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from utils import bc_config, config_hash, make_cfg_policy, make_logger, make_suite  # noqa: E402
+
+import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
+
+
+def run(cfg: DictConfig) -> float:
+    """Run (or resume) one job; returns its Average Acc. (for Hydra sweepers)."""
+    from topic_rl.continual import make_strategy
+    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.fsail.runner import run_fsail
+    from topic_rl.fsail.stream import FSAILStream
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    torch.set_num_threads(1)
+    out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    suite = make_suite(cfg.suite)
+    encoder = FrozenTextEncoder()
+    policy = make_cfg_policy(cfg, suite, encoder)
+    logger = make_logger(cfg, out, f"{cfg.method.name}-{suite.name}-{cfg.shots}shot-seed{cfg.seed}")
+    strategy = make_strategy(cfg.method.name, policy, encoder, base=bc_config(cfg.train),
+                             session=bc_config(cfg.session), logger=logger,
+                             **OmegaConf.to_container(cfg.method.options))
+    stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=cfg.policy.horizon,
+                         memory_per_task=strategy.memory_per_task, access=strategy.access)
+    evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval)))
+    suite_text = Path(suite.path).read_text()
+    base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{config_hash(suite_text, cfg.seed, cfg.policy, cfg.train)}"
+    identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root")])
+    result = run_fsail(strategy, stream, evaluator, out_dir=out, logger=logger, base_dir=base_dir,
+                       run_info={"config": OmegaConf.to_container(cfg, resolve=True),
+                                 "identity": OmegaConf.to_container(identity, resolve=True)})
+    m = result["metrics"]
+    print(f"{cfg.method.name} {suite.name} {cfg.shots}-shot seed {cfg.seed}: per-session accuracy "
+          + " ".join(f"{100 * v:.1f}" for v in m["per_session_acc"])
+          + f" | Average Acc. {100 * m['average_acc']:.1f} | {out / 'results.json'}")
+    if logger is not None:
+        logger.log_scalar("fsail/average_acc", m["average_acc"], step=len(m["per_session_acc"]))
+    (out / "config.json").write_text(json.dumps(OmegaConf.to_container(cfg, resolve=True), indent=1))
+    return m["average_acc"]
+
+
+main = hydra.main(config_path="config", config_name="fsail", version_base="1.3")(run)
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+import pytest
+import torch
+
+from topic_rl.continual import MixedSource, make_strategy
+from topic_rl.continual.trainer import BCConfig
+from topic_rl.envs.factory import make_env
+from topic_rl.fsail.stream import FSAILStream
+from topic_rl.modules.policy import make_policy
+from topic_rl.modules.text import FrozenTextEncoder
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    return FrozenTextEncoder()
+
+
+def _strategy(method, suite, encoder, **options):
+    torch.manual_seed(0)
+    policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=4, width=32, depth=1)
+    return make_strategy(method, policy, encoder, base=BCConfig(steps=30, batch_size=32, progress=False),
+                         session=BCConfig(steps=30, batch_size=16, warmup_steps=5, progress=False), **options)
+
+
+def _sessions(strategy, suite, cache):
+    stream = FSAILStream(suite, shots=1, seed=0, horizon=4, memory_per_task=strategy.memory_per_task,
+                         access=strategy.access, root=cache)
+    for session in stream:
+        strategy.begin_session(session)
+        strategy.fit(session)
+        strategy.end_session(session)
+        yield session
+
+
+def test_sprompts_key_picks_the_right_session_on_held_out_observations(tiny_suite, demo_cache, encoder):
+    strategy = _strategy("sprompts", tiny_suite, encoder)
+    for session in _sessions(strategy, tiny_suite, demo_cache):
+        if session.index == 0:
+            frozen = {k: p.detach().clone() for k, p in strategy.policy.named_parameters()}
+    policy = strategy.eval_policy()
+    for task, expected in (("PushCube", 0), ("PullCube", 0), ("PickCube", 1)):
+        env = make_env(tiny_suite.task(task), tiny_suite)
+        # evaluation seeds: never in any demo
+        obs = torch.stack([_reset(env, s) for s in range(1_000_000, 1_000_004)])
+        env.close()
+        assert (policy.select(obs) == expected).all(), task
+        out = policy(obs.clone())
+        assert out["action_chunk"].shape == (4, 4, 7)
+    # the base backbone and head stayed frozen through session 1
+    assert all(torch.equal(frozen[k], p) for k, p in strategy.policy.named_parameters())
+    prompted = strategy.eval_policy().prompted(0)
+    assert not torch.allclose(prompted(obs.clone())["action_chunk"], strategy.policy(obs.clone())["action_chunk"])
+
+
+def _reset(env, seed):
+    from tensordict import TensorDict
+
+    return env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
+
+
+def test_replay_mixes_memory_into_every_batch(tiny_suite, demo_cache, encoder):
+    strategy = _strategy("replay", tiny_suite, encoder, memory_per_task=1, replay_fraction=0.5)
+    sessions = list(_sessions(strategy, tiny_suite, demo_cache))
+    source = strategy.training_source(sessions[-1])
+    assert isinstance(source, MixedSource)
+    batch = source.sample(16)
+    # one current task + two remembered ones, same share each
+    assert sorted(int(td["instruction"][0]) for td in batch.tensordicts) == sorted(
+        tiny_suite.task(n).instruction_id for n in ("PickCube", "PushCube", "PullCube"))
+    assert sessions[-1].memory.num_episodes() == {"PushCube": 1, "PullCube": 1}
+
+
+def test_ewc_holds_important_parameters_nearer_the_anchor_than_finetune(tiny_suite, demo_cache, encoder):
+    final, anchors = {}, {}
+    for method, options in (("finetune", {}), ("ewc", {"ewc_weight": 100.0})):
+        strategy = _strategy(method, tiny_suite, encoder, **options)
+        for session in _sessions(strategy, tiny_suite, demo_cache):
+            if session.index == 0:
+                anchors[method] = {k: p.detach().clone() for k, p in strategy.policy.named_parameters()}
+        final[method] = {k: p.detach().clone() for k, p in strategy.policy.named_parameters()}
+    fisher = strategy.ewc.fisher  # the importance the ewc run accumulated
+    assert all(torch.equal(anchors["ewc"][k], anchors["finetune"][k]) for k in fisher)
+
+    def distance(method, weighted):
+        return sum(((fisher[k] if weighted else 1) * (final[method][k] - anchors[method][k]) ** 2).sum().item()
+                   for k in fisher)
+    assert distance("ewc", weighted=True) < 0.3 * distance("finetune", weighted=True)
+    assert distance("ewc", weighted=False) < distance("finetune", weighted=False)

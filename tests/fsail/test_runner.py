@@ -1,0 +1,66 @@
+import json
+
+import pytest
+import torch
+
+from topic_rl.continual import make_strategy
+from topic_rl.continual.trainer import BCConfig
+from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+from topic_rl.fsail.runner import RunCheckpointError, run_fsail
+from topic_rl.fsail.stream import FSAILStream
+from topic_rl.modules.policy import make_policy
+from topic_rl.modules.text import FrozenTextEncoder
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    return FrozenTextEncoder()
+
+
+def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, **options):
+    torch.manual_seed(0)
+    policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=4, width=32, depth=1)
+    strategy = make_strategy(method, policy, encoder, base=BCConfig(steps=40, batch_size=32, progress=False),
+                             session=BCConfig(steps=20, batch_size=16, warmup_steps=5, progress=False),
+                             **options)
+    stream = FSAILStream(suite, shots=1, seed=0, horizon=4, memory_per_task=strategy.memory_per_task,
+                         access=strategy.access, root=cache)
+    evaluator = Evaluator(suite, EvalConfig(episodes=1, repeats=1, num_workers=1, progress=False))
+    return run_fsail(strategy, stream, evaluator, out_dir=out, base_dir=base_dir, stop_after=stop_after,
+                     run_info={"method": method})
+
+
+def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, demo_cache, encoder, tmp_path):
+    full = _run("finetune", tiny_suite, demo_cache, encoder, tmp_path / "full")
+    assert full["complete"] and len(full["acc_matrix"]) == 2
+    assert full["acc_matrix"][0][2] is None  # PickCube unseen after session 0
+    assert all(v is not None for v in full["acc_matrix"][1])
+
+    part = _run("finetune", tiny_suite, demo_cache, encoder, tmp_path / "killed", stop_after=0)
+    assert not part["complete"] and len(part["acc_matrix"]) == 1
+    resumed = _run("finetune", tiny_suite, demo_cache, encoder, tmp_path / "killed")
+    assert resumed["acc_per_repeat"] == full["acc_per_repeat"]
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)["strategy"]["policy"]
+    b = torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=False)["strategy"]["policy"]
+    # the same weights up to float rounding (CPU kernels may round differently on reloaded
+    # tensors), not just the same successes
+    assert all(torch.allclose(a[k], b[k], atol=1e-4) for k in a if isinstance(a[k], torch.Tensor))
+
+    with pytest.raises(RunCheckpointError, match="another run configuration"):
+        _run("replay", tiny_suite, demo_cache, encoder, tmp_path / "full")
+
+
+@pytest.mark.parametrize("method", ["replay", "ewc", "sprompts", "joint"])
+def test_every_method_runs_and_shares_the_base_session(method, tiny_suite, demo_cache, encoder, tmp_path_factory):
+    base = tmp_path_factory.getbasetemp() / "shared_base"
+    out = tmp_path_factory.mktemp(method)
+    result = _run(method, tiny_suite, demo_cache, encoder, out, base_dir=base)
+    assert (base / "policy.pt").is_file() and (base / "eval.json").is_file()
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["method"] == method and saved["complete"] and saved["tasks"] == ["PushCube", "PullCube", "PickCube"]
+    assert saved["reference"] == (method == "joint")
+    assert set(saved["metrics"]) >= {"average_acc", "per_session_acc", "forgetting", "bwt", "fwt"}
+    assert saved["versions"]["torchrl"] and saved["wall_times"][0]["session"] == 0
+    if method == "replay":
+        assert saved["replay_memory"] == {"per_task": 2, "episodes": {"PushCube": 2, "PullCube": 2}}
+    assert result["acc_matrix"] == saved["acc_matrix"]

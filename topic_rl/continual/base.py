@@ -1,0 +1,148 @@
+"""One interface for every continual-learning method, and the plain fine-tuning baseline.
+
+A strategy owns the policy and runs, for each :class:`~topic_rl.fsail.stream.Session`:
+``begin_session`` (register the new tasks' state entries, fit their normalisation on the
+session's data), ``fit`` (train on what the session gives it) and ``end_session`` (whatever
+the method keeps: importance, keys, merged weights). ``eval_policy()`` is what the evaluator
+rolls out. ``state_dict``/``load_state_dict`` hold everything a resumed run needs.
+
+Class attributes declare what the method may see: ``memory_per_task`` (the replay
+exemption, 0 = none) and ``access`` (``"joint"`` only for the oracle reference, which sets
+``reference = True`` so reports label it).
+
+Example:
+    >>> from topic_rl.continual import make_strategy  # doctest: +SKIP
+    >>> strategy = make_strategy("finetune", policy, encoder, base=BCConfig(steps=3000),
+    ...                          session=BCConfig(steps=300))  # doctest: +SKIP
+    >>> run_fsail(strategy, stream, evaluator, out_dir="outputs/run")  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from tensordict import LazyStackedTensorDict
+from torch import nn
+
+from topic_rl.continual.trainer import BCConfig, BCTrainer, batch_bc_loss, make_bc_loss
+from topic_rl.modules.policy import state_tokenizer
+
+
+class MixedSource:
+    """Batches drawn from several sources (partitions, a replay memory), by fixed fractions.
+
+    Each source returns a task-balanced lazy stack; the result stacks all their tasks, so a
+    batch is ``[sum of tasks, per-task]`` as long as each source gets a multiple of its tasks.
+    """
+
+    def __init__(self, sources: Sequence, fractions: Sequence[float]):
+        if len(sources) != len(fractions) or not sources:
+            raise ValueError("MixedSource needs one fraction per source")
+        total = float(sum(fractions))
+        self.sources, self.fractions = list(sources), [f / total for f in fractions]
+
+    def sample(self, batch_size: int) -> LazyStackedTensorDict:
+        parts = []
+        for source, frac in zip(self.sources, self.fractions):
+            n = max(len(source.task_names), int(round(batch_size * frac)))
+            parts.extend(source.sample(n).tensordicts)
+        per_task = min(p.shape[0] for p in parts)
+        return LazyStackedTensorDict.lazy_stack([p[:per_task] for p in parts], dim=0)
+
+
+class Strategy:
+    """Base class; :class:`Finetune` is the plain method (see module docstring).
+
+    Args:
+        policy: the policy from :func:`topic_rl.modules.policy.make_policy`.
+        encoder: the frozen text encoder (embeds new tasks' state-entry names).
+        base: BC settings of the base session.
+        session: BC settings of every incremental session.
+        logger: a TorchRL logger, or ``None``.
+    """
+
+    name = "strategy"
+    memory_per_task = 0
+    access = "continual"
+    reference = False
+
+    def __init__(self, policy: nn.Module, encoder, *, base: BCConfig | None = None,
+                 session: BCConfig | None = None, logger=None, **options):
+        if options:
+            raise TypeError(f"{type(self).__name__} has no option(s) {sorted(options)}")
+        self.policy, self.encoder, self.logger = policy, encoder, logger
+        self.base_cfg = base or BCConfig()
+        self.session_cfg = session or BCConfig(steps=300, warmup_steps=20)
+        self.trained_steps = 0  # over all sessions, for the logger's step axis
+
+    # ------------------------------------------------------------------ session hooks
+    def begin_session(self, session) -> None:
+        """Register the new tasks' state entries and fit their normalisation."""
+        part = session.partition
+        obs = [part.task_buffer(t)[:]["observation"] for t in part.task_names]
+        tokenizer = state_tokenizer(self.policy)
+        tokenizer.register_names({k for o in obs for k in o.keys(True, True)}, self.encoder)
+        tokenizer.fit_normalization(obs)
+
+    def training_source(self, session):
+        """What :meth:`fit` samples from (default: the session's own partition)."""
+        return session.partition
+
+    def trainable(self, session) -> list[nn.Parameter]:
+        """Parameters :meth:`fit` trains (default: every trainable one)."""
+        return [p for p in self.policy.parameters() if p.requires_grad]
+
+    def train_module(self, session) -> nn.Module:
+        """The module the BC loss calls (default: the policy)."""
+        return self.policy
+
+    def penalties(self, session) -> list:
+        return []
+
+    def fit(self, session, checkpoint: str | Path | None = None) -> dict:
+        """BC on :meth:`training_source`; ``checkpoint`` makes the session's training resumable."""
+        cfg = self.base_cfg if session.index == 0 else self.session_cfg
+        trainer = BCTrainer(self.train_module(session), cfg, params=self.trainable(session),
+                            logger=self.logger, checkpoint=checkpoint,
+                            penalties=self.penalties(session), log_prefix=f"session{session.index}/train",
+                            log_step_offset=self.trained_steps)
+        stats = trainer.fit(self.training_source(session))
+        self.trained_steps += trainer.step
+        return stats
+
+    def end_session(self, session) -> None:
+        pass
+
+    def eval_policy(self) -> nn.Module:
+        return self.policy
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {"policy": self.policy.state_dict(), "trained_steps": self.trained_steps}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.trained_steps = int(state.get("trained_steps", 0))
+
+    def describe(self) -> dict:
+        """What a report records about the method."""
+        return {"name": self.name, "memory_per_task": self.memory_per_task, "access": self.access,
+                "reference": self.reference}
+
+
+class Finetune(Strategy):
+    """The plain transformer policy: base multi-task BC, then BC on each new session's data."""
+
+    name = "finetune"
+
+
+def fisher_batches(source, count: int, batch_size: int):
+    """``count`` batches of ``source`` (for importance estimates)."""
+    return [source.sample(batch_size) for _ in range(count)]
+
+
+def bc_loss_fn(module: nn.Module, loss_function: str = "l1"):
+    """A callable batch -> mean BC loss over its task sub-batches."""
+    loss = make_bc_loss(module, loss_function)
+    return lambda batch: batch_bc_loss(loss, batch)

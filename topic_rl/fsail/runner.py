@@ -1,0 +1,210 @@
+"""Run one strategy through an FSAIL stream: train, evaluate every seen task, checkpoint.
+
+:func:`run_fsail` goes session by session: ``begin_session`` -> ``fit`` -> ``end_session``
+-> evaluation on every task seen so far (one row of the accuracy matrix ``acc[r, t, i]``,
+per evaluation repeat ``r``) -> an atomic checkpoint (strategy state, the accuracy matrix,
+the stream's memory indices, torch's RNG state, wall times). A killed run started again
+with the same arguments resumes at the first unfinished session; since every session's
+batches and seeds are fixed by ``(seed, session)`` it ends with the same matrix.
+
+The base session can be shared (``base_dir``): the first run trains it and stores the
+policy and its evaluation there; every later run with the same base folder (same suite,
+seed, policy and base training settings, which the caller encodes in the folder name)
+loads them instead of training again. Methods whose session-0 policy is not the plain
+base policy set ``shares_base_eval = False`` and are evaluated themselves.
+
+Example:
+    >>> from topic_rl.fsail.runner import run_fsail  # doctest: +SKIP
+    >>> result = run_fsail(strategy, stream, evaluator, out_dir="outputs/finetune")  # doctest: +SKIP
+    >>> result["metrics"]["average_acc"]  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from topic_rl.fsail.metrics import metrics_over_repeats
+from topic_rl.fsail.stream import FSAILStream
+
+CHECKPOINT = "checkpoint.pt"
+
+
+class RunCheckpointError(RuntimeError):
+    """A run checkpoint that belongs to another run configuration."""
+
+
+def atomic_save(obj, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _eval_fingerprint(evaluator) -> dict:
+    cfg = {k: v for k, v in asdict(evaluator.cfg).items() if k != "progress"}
+    return {"eval": cfg, "suite": str(evaluator.suite.path)}
+
+
+def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, logger=None,
+              base_dir: str | Path | None = None, stop_after: int | None = None,
+              run_info: dict | None = None) -> dict:
+    """Run (or resume) ``strategy`` on ``stream``; returns the run's result dict.
+
+    ``stop_after`` ends the run after that session (as if killed there; used by tests and
+    to split long runs). ``run_info["config"]`` is stored with the result;
+    ``run_info["identity"]`` (default: all of ``run_info``) must match a checkpoint's to
+    resume from it.
+    """
+    out_dir = Path(out_dir)
+    tasks = stream.task_order()
+    intro = [next(s for s in range(stream.num_sessions) if t in stream.tasks_seen(s)) for t in tasks]
+    columns = {t.name: i for i, t in enumerate(tasks)}
+    repeats = evaluator.cfg.repeats or max(t.eval_repeats for t in tasks)
+    run_info = dict(run_info or {})
+    fingerprint = {"run": run_info.get("identity", run_info), "strategy": strategy.describe(), **_eval_fingerprint(evaluator),
+                   "shots": stream.shots, "seed": stream.seed}
+    acc = torch.full((repeats, stream.num_sessions, len(tasks)), float("nan"))
+    times: list[dict] = []
+    start = 0
+    ckpt_path = out_dir / CHECKPOINT
+    if ckpt_path.is_file():
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if state["fingerprint"] != fingerprint:
+            raise RunCheckpointError(
+                f"{ckpt_path}: written by another run configuration; use another output folder "
+                "or delete this one to start over")
+        strategy.load_state_dict(state["strategy"])
+        acc, times, start = state["acc"], state["times"], state["completed"] + 1
+        torch.set_rng_state(state["rng"])
+    last = stream.num_sessions - 1 if stop_after is None else min(stop_after, stream.num_sessions - 1)
+
+    for t in range(start, last + 1):
+        torch.manual_seed(stream.seed * 1000 + t)  # each session's randomness fixed by (seed, t)
+        session = stream.session(t)
+        if start and t == start and stream.memory is not None:
+            _check_memory(stream, state, ckpt_path)
+        tic = time.time()
+        strategy.begin_session(session)
+        base = Path(base_dir) if base_dir is not None and t == 0 else None
+        if base is not None and (base / "policy.pt").is_file():
+            strategy.policy.load_state_dict(torch.load(base / "policy.pt", map_location="cpu",
+                                                       weights_only=False))
+            train_stats = {"shared_base": str(base)}
+        else:
+            ckpt = (base / "train.pt") if base is not None else out_dir / f"session{t}_train.pt"
+            train_stats = strategy.fit(session, checkpoint=ckpt)
+            if base is not None:
+                atomic_save(strategy.policy.state_dict(), base / "policy.pt")
+            ckpt.unlink(missing_ok=True)
+        strategy.end_session(session)
+        train_s = time.time() - tic
+
+        tic = time.time()
+        row = _evaluate_session(strategy, evaluator, session, base)
+        for name, rates in row.items():
+            acc[:, t, columns[name]] = rates[:repeats]
+        eval_s = time.time() - tic
+        times.append({"session": t, "train_s": train_s, "eval_s": eval_s, **{
+            k: v for k, v in train_stats.items() if isinstance(v, (int, float, str))}})
+        if logger is not None:
+            logger.log_scalar("fsail/session_acc", float(torch.nanmean(acc[:, t]).item()), step=t)
+            for name in row:
+                logger.log_scalar(f"fsail/acc/{name}", float(acc[:, t, columns[name]].mean()), step=t)
+        atomic_save({"completed": t, "acc": acc, "strategy": strategy.state_dict(),
+                     "stream": stream.state_dict(), "rng": torch.get_rng_state(), "times": times,
+                     "fingerprint": fingerprint}, ckpt_path)
+        result = make_result(acc[:, : t + 1], tasks, intro, stream, strategy, run_info, times,
+                             complete=t == stream.num_sessions - 1)
+        atomic_write_text(out_dir / "results.json", json.dumps(result, indent=1))
+    if start > last:  # nothing left to run: the stored result
+        result = make_result(acc[:, : last + 1], tasks, intro, stream, strategy, run_info, times,
+                             complete=last == stream.num_sessions - 1)
+    return result
+
+
+def _check_memory(stream, state, path) -> None:
+    saved = (state.get("stream") or {}).get("memory") or {}
+    if saved and saved.get("kept") != stream.memory.kept:
+        raise RunCheckpointError(f"{path}: the replay memory rebuilt on resume differs from the "
+                                 "one the run kept (demo cache changed?); start the run over")
+
+
+def _evaluate_session(strategy, evaluator, session, base: Path | None) -> dict:
+    """``{task: success per repeat}`` on every seen task (session 0 shared through ``base``)."""
+    fingerprint = _eval_fingerprint(evaluator)
+    cache = base / "eval.json" if base is not None and getattr(strategy, "shares_base_eval", True) else None
+    if cache is not None and cache.is_file():
+        stored = json.loads(cache.read_text())
+        if stored["fingerprint"] == fingerprint:
+            return {k: torch.tensor(v) for k, v in stored["success"].items()}
+    result = evaluator.evaluate(strategy.eval_policy(), session.seen_tasks)
+    row = {k: v.float() for k, v in result.items()}
+    if cache is not None:
+        atomic_write_text(cache, json.dumps({"fingerprint": fingerprint,
+                                             "success": {k: v.tolist() for k, v in row.items()}}))
+    return row
+
+
+def package_versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("topic-rl", "torch", "torchrl", "tensordict", "mani-skill", "sapien", "gymnasium"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _json_safe(value):
+    """NaN (e.g. forgetting before any later session) -> null, so the file is strict JSON."""
+    if isinstance(value, float):
+        return None if value != value else value
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def make_result(acc: torch.Tensor, tasks, intro, stream, strategy, run_info: dict, times: list,
+                complete: bool) -> dict:
+    """The ``results.json`` content of a (possibly partial) run."""
+    sessions = acc.shape[1]
+    mean, std = acc.mean(0), acc.std(0, unbiased=False)
+    to_list = lambda m: [[None if torch.isnan(v) else round(float(v), 6) for v in row] for row in m]  # noqa: E731
+    memory = stream.memory.num_episodes() if stream.memory is not None else {}
+    return _json_safe({
+        "suite": stream.suite.name,
+        "shots": stream.shots,
+        "method": strategy.name,
+        "reference": strategy.reference,
+        "seed": stream.seed,
+        "complete": complete,
+        "tasks": [t.name for t in tasks],
+        "task_session": list(intro),
+        "acc_matrix": to_list(mean),
+        "acc_std": to_list(std),
+        "acc_per_repeat": [to_list(a) for a in acc],
+        "metrics": metrics_over_repeats(acc, intro) if sessions else {},
+        "strategy": strategy.describe(),
+        "replay_memory": {"per_task": stream.memory.per_task, "episodes": memory} if memory else None,
+        "config": run_info.get("config"),
+        "versions": package_versions(),
+        "wall_times": times,
+        "wall_time_s": sum(t["train_s"] + t["eval_s"] for t in times),
+    })

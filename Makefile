@@ -1,6 +1,6 @@
 # topic-rl: `make demo` (the main job), `make test`, `make setup` (both call setup).
 PY := .venv/bin/python
-SUITE ?= envs/mini.yaml
+SUITE ?= mini
 
 .PHONY: setup test test-slow demo demos-full lint bench
 
@@ -14,8 +14,8 @@ test-slow: setup
 	$(PY) -m pytest -q -m slow
 
 demo: setup
-	$(PY) tools/make_demos.py --suite $(SUITE)
-	$(PY) tools/session_summary.py --suite $(SUITE)
+	$(PY) tools/make_demos.py --suite envs/$(SUITE).yaml
+	$(PY) recipes/grid.py --config-name demo suite=$(SUITE)
 
 demos-full: setup
 	$(PY) tools/make_demos.py --suite envs/fsail15.yaml

@@ -4,6 +4,7 @@ name: mini
 description: 3 base tasks (push, pull, pick) and 2 incremental tasks (stack, lift a peg upright)
 shots: [1, 5]
 sim_backend: cpu
+action_dim: 7            # pd_ee_delta_pose with the gripper: every mini task is a Panda arm
 defaults:
   obs_mode: state_dict
   control_mode: pd_ee_delta_pose

@@ -26,6 +26,7 @@ eval:
   num_workers: 2
   steps_per_chunk: 4
   temporal_ensemble: true   # measured better than 4-step receding horizon on mini (BENCHMARKS.md)
+  backend: serial        # measured faster than one process per env on 2 cores (BENCHMARKS.md)
 logger:
   backend: wandb         # wandb (offline unless WANDB_API_KEY is set) | csv | ""
   project: topic-rl

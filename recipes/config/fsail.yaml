@@ -41,6 +41,7 @@ eval:
   num_workers: 2
   steps_per_chunk: 4
   temporal_ensemble: true
+  backend: serial        # measured faster than one process per env on 2 cores (BENCHMARKS.md)
 logger:
   backend: wandb         # wandb (offline unless WANDB_API_KEY is set) | csv | ""
   project: topic-rl

@@ -85,3 +85,35 @@ def test_ewc_holds_important_parameters_nearer_the_anchor_than_finetune(tiny_sui
                    for k in fisher)
     assert distance("ewc", weighted=True) < 0.3 * distance("finetune", weighted=True)
     assert distance("ewc", weighted=False) < distance("finetune", weighted=False)
+
+
+def test_topic_graph_merge_and_state_roundtrip(tiny_suite, demo_cache, encoder):
+    from topic_rl.continual.ces import ces_merge
+
+    strategy = _strategy("topic", tiny_suite, encoder, stage2_steps=10)
+    for session in _sessions(strategy, tiny_suite, demo_cache):
+        if session.index == 0:
+            assert strategy.graph.names == ["PushCube", "PullCube"]  # stage 2: one node per base task
+            backbone = {k: p.detach().clone() for k, p in strategy.policy.named_parameters()}
+            batch = session.partition.sample(8)
+    graph = strategy.graph
+    assert graph.names == ["PushCube", "PullCube", "PickCube"]
+    hand = ces_merge(graph.weights[2], graph.weights[:2], graph.relations(2), strategy.w_base, 0.2, 0.8)
+    assert all(torch.equal(strategy.current[k], hand[k]) for k in hand.keys(True, True))
+    assert all(torch.equal(backbone[k], p) for k, p in strategy.policy.named_parameters())  # R frozen
+
+    obs = batch.tensordicts[0].clone()
+    out = strategy.eval_policy()(obs.clone())
+    assert (out["task_index"] == strategy.slots["PushCube"]).all()  # found from the instruction
+    again = _strategy("topic", tiny_suite, encoder, stage2_steps=10)
+    again.load_state_dict(strategy.state_dict())
+    assert torch.equal(again.eval_policy()(obs.clone())["action_chunk"], out["action_chunk"])
+    assert again.graph.names == graph.names
+
+
+def test_tsp_uses_the_newest_head_without_merging(tiny_suite, demo_cache, encoder):
+    strategy = _strategy("tsp", tiny_suite, encoder, stage2_steps=10)
+    for _ in _sessions(strategy, tiny_suite, demo_cache):
+        pass
+    assert all(torch.equal(strategy.current[k], strategy.graph.weights[-1][k])
+               for k in strategy.current.keys(True, True))

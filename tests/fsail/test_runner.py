@@ -50,7 +50,7 @@ def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, d
         _run("replay", tiny_suite, demo_cache, encoder, tmp_path / "full")
 
 
-@pytest.mark.parametrize("method", ["replay", "ewc", "sprompts", "joint"])
+@pytest.mark.parametrize("method", ["replay", "ewc", "sprompts", "tsp", "topic", "joint"])
 def test_every_method_runs_and_shares_the_base_session(method, tiny_suite, demo_cache, encoder, tmp_path_factory):
     base = tmp_path_factory.getbasetemp() / "shared_base"
     out = tmp_path_factory.mktemp(method)

@@ -13,12 +13,12 @@ def test_grid_runs_methods_and_writes_the_report(tmp_path, tiny_suite_path, demo
     env = {**os.environ, "TOPIC_RL_CACHE": str(demo_cache), "TQDM_DISABLE": "1"}
     out = tmp_path / "grid"
     cmd = [sys.executable, "recipes/grid.py", f"suite={tiny_suite_path}", f"out_root={out}",
-           "method=finetune,sprompts", "shots=1", "seed=0", "train.steps=10", "train.batch_size=16",
+           "method=finetune,topic", "shots=1", "seed=0", "train.steps=10", "train.batch_size=16",
            "session.steps=5", "session.batch_size=8", "policy.width=32", "policy.depth=1",
            "eval.episodes=1", "eval.repeats=1", "eval.num_workers=1", "logger.backend=csv"]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    for method in ("finetune", "sprompts"):
+    for method in ("finetune", "topic"):
         result = json.loads((out / method / "1shot" / "seed0" / "results.json").read_text())
         assert result["complete"] and result["method"] == method
         assert result["config"]["method"]["name"] == method
@@ -26,6 +26,6 @@ def test_grid_runs_methods_and_writes_the_report(tmp_path, tiny_suite_path, demo
     assert len(bases) == 1  # trained once, shared by both methods
     report = out / "report"
     for name in ("sessions_tiny_1shot.md", "sessions_tiny_1shot.tex", "curves_tiny_1shot.png",
-                 "tasks_tiny_1shot_finetune.md", "heatmap_tiny_1shot_sprompts.png", "summary.json"):
+                 "tasks_tiny_1shot_finetune.md", "heatmap_tiny_1shot_topic.png", "summary.json"):
         assert (report / name).is_file(), name
     assert "| finetune |" in proc.stdout and "Average Acc." in proc.stdout

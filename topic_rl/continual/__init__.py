@@ -1,9 +1,9 @@
-"""Continual-learning strategies (one interface), the BC trainer.
+"""Continual-learning strategies (one interface), the BC trainer, CES.
 
 Example:
     >>> from topic_rl.continual import STRATEGIES
     >>> sorted(STRATEGIES)
-    ['ewc', 'finetune', 'joint', 'replay', 'sprompts']
+    ['ewc', 'finetune', 'joint', 'replay', 'sprompts', 'topic', 'tsp']
 """
 
 from topic_rl.continual.base import Finetune, MixedSource, Strategy
@@ -11,9 +11,10 @@ from topic_rl.continual.ewc import EWC
 from topic_rl.continual.joint import Joint
 from topic_rl.continual.replay import Replay
 from topic_rl.continual.sprompts import SPrompts
+from topic_rl.continual.topic import TOPIC, TSP
 
 STRATEGIES: dict[str, type[Strategy]] = {
-    cls.name: cls for cls in (Finetune, Replay, EWC, SPrompts, Joint)
+    cls.name: cls for cls in (Finetune, Replay, EWC, SPrompts, TSP, TOPIC, Joint)
 }
 
 
@@ -25,4 +26,4 @@ def make_strategy(name: str, policy, encoder, **kwargs) -> Strategy:
 
 
 __all__ = ["EWC", "Finetune", "Joint", "MixedSource", "Replay", "SPrompts", "STRATEGIES", "Strategy",
-           "make_strategy"]
+           "TOPIC", "TSP", "make_strategy"]

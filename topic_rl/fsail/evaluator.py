@@ -22,6 +22,7 @@ Example:
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import torch
@@ -44,6 +45,7 @@ class EvalConfig:
     temporal_ensemble: bool = False
     ensemble_decay: float = 0.01  # ACT's m in exp(-m * i)
     action_key: str = "action_chunk"
+    backend: str = "parallel"  # "parallel": one process per worker; "serial": all in this one
     progress: bool = True
 
 
@@ -124,8 +126,12 @@ class Evaluator:
         """``success_once`` (bool ``[len(seeds)]``, in seed order) of the policy on ``seeds``."""
         workers = max(1, min(self.cfg.num_workers, len(seeds)))
         fns = worker_env_fns(task, self.suite, workers, seeds)
-        env = (SerialEnv if workers == 1 else ParallelEnv)(workers, fns, **(
-            {} if workers == 1 else {"mp_start_method": "spawn"}))
+        if self.cfg.backend not in ("parallel", "serial"):
+            raise ValueError(f"EvalConfig.backend must be 'parallel' or 'serial', got {self.cfg.backend!r}")
+        serial = workers == 1 or self.cfg.backend == "serial"
+        tic = time.perf_counter()
+        env = SerialEnv(workers, fns) if serial else ParallelEnv(workers, fns, mp_start_method="spawn")
+        self.steps = 0  # env steps taken (all workers), for throughput figures
         results = torch.zeros(len(seeds), dtype=torch.bool)
         # worker w plays seeds w, w + W, ...: its k-th episode is seed index w + k * W
         episode = torch.zeros(workers, dtype=torch.long)
@@ -137,10 +143,12 @@ class Evaluator:
                    disable=not self.cfg.progress, leave=False)
         try:
             td = env.reset()
+            self.startup_s = time.perf_counter() - tic  # env start-up + first reset
             while active.any():
                 td.set("action", executor.act(policy, td))
                 td.set("_step", active.clone())
                 nxt = env.step(td).get("next")
+                self.steps += int(active.sum())
                 succeeded |= nxt["success"].reshape(workers) & active
                 ended = nxt["done"].reshape(workers) & active
                 td = _carry(td, nxt, active)
@@ -162,14 +170,16 @@ class Evaluator:
         return results
 
     def evaluate(self, policy, tasks) -> TensorDict:
-        """Success rate per repeat for each task: ``{task name: [repeats]}``."""
+        """Success rate per repeat for each task: ``{task name: [repeats]}``.
+
+        All repeats of a task run on one set of envs (started once per task).
+        """
         out = {}
         for task in tasks:
             repeats = self.cfg.repeats or task.eval_repeats
-            out[task.name] = torch.stack([
-                self.run_episodes(policy, task, self.seeds(task, r)).float().mean()
-                for r in range(repeats)
-            ])
+            seeds = [s for r in range(repeats) for s in self.seeds(task, r)]
+            success = self.run_episodes(policy, task, seeds).float()
+            out[task.name] = success.reshape(repeats, -1).mean(-1)
         return TensorDict(out, batch_size=[])
 
 

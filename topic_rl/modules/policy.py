@@ -67,16 +67,19 @@ def make_policy(
 
 
 def with_prompts(policy: TensorDictSequential, prompt_modules: Sequence[TensorDictModule],
-                 prompt_key="prompts", head: nn.Module | None = None) -> TensorDictSequential:
+                 prompt_key="prompts", head: nn.Module | None = None,
+                 after: Sequence[TensorDictModule] = ()) -> TensorDictSequential:
     """The same policy (shared parameters) with prompt tokens in the MVTE's prompt slot.
 
-    ``prompt_modules`` write ``prompt_key`` (``[*B, n, C]``) from the batch; ``head`` (a
+    ``prompt_modules`` write ``prompt_key`` (``[*B, n, C]``) from the batch; ``after`` run
+    between the MVTE and the head (e.g. TSP's prompt fusion); ``head`` (a
     ``TensorDictModule``, default: the policy's own) replaces the action head.
     """
     *front, mvte, own_head = list(policy.module)
     mvte = TensorDictModule(mvte.module, in_keys=list(mvte.in_keys) + [prompt_key],
                             out_keys=list(mvte.out_keys))
-    return TensorDictSequential(*front, *prompt_modules, mvte, head if head is not None else own_head)
+    return TensorDictSequential(*front, *prompt_modules, mvte, *after,
+                                head if head is not None else own_head)
 
 
 def backbone(policy: TensorDictSequential) -> nn.ModuleList:
@@ -87,6 +90,14 @@ def backbone(policy: TensorDictSequential) -> nn.ModuleList:
 def policy_weights(policy: TensorDictSequential) -> nn.Module:
     """W: the action head."""
     return policy.module[-1]
+
+
+def instructions_of(policy: TensorDictSequential) -> tuple[str, ...]:
+    """The instruction table the policy's ``instruction`` entry indexes."""
+    for module in policy.module:
+        if isinstance(module.module, InstructionTable):
+            return module.module.instructions
+    raise ValueError("this policy has no InstructionTable")
 
 
 def policy_width(policy: TensorDictSequential) -> int:

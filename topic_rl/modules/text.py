@@ -94,6 +94,7 @@ class InstructionTable(nn.Module):
 
     def __init__(self, instructions: Sequence[str], encoder: FrozenTextEncoder, max_tokens: int = 16):
         super().__init__()
+        self.instructions = tuple(instructions)
         tokens, mask = encoder.encode_tokens(list(instructions), max_tokens)
         self.register_buffer("table", tokens)
         self.register_buffer("table_mask", mask)

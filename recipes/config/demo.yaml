@@ -1,0 +1,14 @@
+# `make demo`: the grid (every method x 1 and 5 shots, seed 0) on mini, sized to finish in
+# well under an hour on 2 CPU cores. The full settings are the grid's defaults (grid.yaml).
+#   python recipes/grid.py --config-name demo
+defaults:
+  - grid
+  - _self_
+suite: mini
+train:
+  steps: 1500
+session:
+  steps: 150
+eval:
+  episodes: 5
+  repeats: 1

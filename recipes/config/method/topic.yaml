@@ -1,0 +1,11 @@
+# TOPIC: task-specific prompts + the Continuous Evolution Strategy (CES) head merge.
+name: topic
+options:
+  num_prompts: 5         # n (paper Fig. 5)
+  projection: avg        # h: avg | linear | mlp (paper Table 6)
+  stage2_steps: null     # BC steps per base task in stage 2 (null: session.steps)
+  descriptor_samples: 512
+  lambda1: 0.2           # task-specific share (paper Table 5)
+  lambda2: 0.8           # W_base share
+  relation: similarity   # s_ij: similarity | distance | softmax
+  temperature: 0.1       # softmax relation only

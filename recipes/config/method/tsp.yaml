@@ -1,0 +1,7 @@
+# TOPIC without CES (ablation): per-task prompts, found from the instruction; newest head acts.
+name: tsp
+options:
+  num_prompts: 5         # n (paper Fig. 5)
+  projection: avg        # h: avg | linear | mlp (paper Table 6)
+  stage2_steps: null     # BC steps per base task in stage 2 (null: session.steps)
+  descriptor_samples: 512

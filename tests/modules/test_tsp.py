@@ -1,0 +1,84 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
+
+from topic_rl.envs import load_suite
+from topic_rl.modules.policy import make_policy
+from topic_rl.modules.text import FrozenTextEncoder
+from topic_rl.modules.tsp import (
+    InstructionTaskLookup,
+    PromptFusion,
+    PromptProjection,
+    TaskSpecificPrompts,
+    add_task_prompts,
+)
+
+INSTRUCTIONS = ["push the cube to the goal", "pick up the cube", "stack the red cube"]
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    return FrozenTextEncoder()
+
+
+def _batch(b=4, instruction=0):
+    obs = TensorDict({"agent": {"qpos": torch.randn(b, 9)}, "extra": {"tcp_pose": torch.randn(b, 7)}}, [b])
+    return TensorDict({"observation": obs, "instruction": torch.full((b,), instruction)}, [b])
+
+
+def _tsp_policy(encoder, projection="avg"):
+    torch.manual_seed(0)
+    policy = make_policy(INSTRUCTIONS, encoder, [("agent", "qpos"), ("extra", "tcp_pose")], action_dim=7,
+                         horizon=4, width=32, depth=1)
+    lookup = InstructionTaskLookup(INSTRUCTIONS, encoder)
+    prompts = TaskSpecificPrompts(num_prompts=5, width=32)
+    for task in range(3):
+        lookup.register(prompts.add_task(), [task])
+    fusion = PromptFusion(32, 5, projection)
+    return policy, add_task_prompts(policy, lookup, prompts, fusion), prompts
+
+
+def test_prompts_change_the_output_and_removing_them_gives_the_plain_policy(encoder):
+    policy, tsp_policy, prompts = _tsp_policy(encoder)
+    batch = _batch()
+    plain = policy(batch.clone())["action_chunk"]
+    out = tsp_policy(batch.clone())
+    assert out["prompts"].shape == (4, 5, 32) and out["features", "prompts"].shape == (4, 5, 32)
+    assert (out["task_index"] == 0).all()
+    assert not torch.allclose(out["action_chunk"], plain)
+    with torch.no_grad():  # another task's prompts give another action
+        prompts.task_parameters(0).add_(1.0)
+    assert not torch.allclose(tsp_policy(batch.clone())["action_chunk"], out["action_chunk"])
+    # without the TSP modules the shared parameters give exactly the plain policy
+    stripped = TensorDictSequential(*[m for m in policy.module])
+    assert torch.equal(stripped(batch.clone())["action_chunk"], plain)
+    assert torch.equal(policy(batch.clone())["action_chunk"], plain)
+
+
+def test_projection_kinds_and_fusion_broadcast():
+    p_hat = torch.randn(2, 5, 8)
+    assert torch.allclose(PromptProjection("avg", 5, 8)(p_hat), p_hat.mean(1))
+    assert PromptProjection("linear", 5, 8)(p_hat).shape == (2, 8)
+    assert PromptProjection("mlp", 5, 8)(p_hat).shape == (2, 8)
+    assert sum(p.numel() for p in PromptProjection("avg", 5, 8).parameters()) == 0
+    with pytest.raises(ValueError, match="one of"):
+        PromptProjection("max", 5, 8)
+    fusion = PromptFusion(8, 5, "avg")
+    td = TensorDict({"features": {"x": torch.zeros(2, 3, 8), "prompts": p_hat}}, [2])
+    x_out = fusion(td)["features", "x"]
+    assert torch.allclose(x_out, p_hat.mean(1, keepdim=True).expand(2, 3, 8))
+
+
+@pytest.mark.parametrize("suite_file", ["envs/mini.yaml", "envs/fsail15.yaml"])
+def test_lookup_finds_the_task_of_held_out_paraphrases(encoder, suite_file):
+    suite = load_suite(suite_file)
+    lookup = InstructionTaskLookup(suite.instructions, encoder)
+    for slot, task in enumerate(suite.tasks):
+        lookup.register(slot, [task.instruction_id])  # only the training instruction
+    assert lookup.lookup([t.instruction_id for t in suite.tasks]) == list(range(len(suite.tasks)))
+    paraphrases = [(slot, p) for slot, t in enumerate(suite.tasks) for p in t.paraphrase_ids]
+    found = lookup.lookup([p for _, p in paraphrases])
+    hits = sum(f == slot for (slot, _), f in zip(paraphrases, found))
+    # measured: 11/15 (mini) and 32/45 (fsail15); chance is 1/5 and 1/15 (tools/bench_lookup.py)
+    assert hits / len(paraphrases) >= 0.65, f"{hits}/{len(paraphrases)} paraphrases found their task"

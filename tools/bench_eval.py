@@ -1,0 +1,87 @@
+"""Evaluation throughput: env steps/s with the policy in the loop, on both cores.
+
+Rolls the default policy (untrained: its episodes run to the time limit, so every episode
+costs the same) out on one suite task through :class:`~topic_rl.fsail.evaluator.Evaluator`
+with two workers, once with a process per worker (``backend=parallel``) and once with both
+envs in this process (``backend=serial``), rounds alternating. Env start-up (creation and
+first reset) is timed apart from stepping; steps/s counts env steps of all workers.
+Last line: JSON figures.
+
+    python tools/bench_eval.py [--suite envs/mini.yaml] [--task PushCube] [--episodes 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+
+import topic_rl  # noqa: F401
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--suite", default="envs/mini.yaml")
+    parser.add_argument("--task", default="PushCube")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--temporal-ensemble", action=argparse.BooleanOptionalAction, default=True)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    from topic_rl.envs import load_suite
+    from topic_rl.envs.factory import make_env
+    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.modules.policy import make_policy
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    suite = load_suite(args.suite)
+    task = suite.task(args.task)
+    env = make_env(task, suite)
+    obs = env.reset()
+    env.close()
+    torch.manual_seed(0)
+    policy = make_policy(suite.instructions, FrozenTextEncoder(), obs["observation"].keys(True, True),
+                         action_dim=suite.action_dim).eval()
+
+    batch = torch.stack([obs, obs]).clone()
+    with torch.no_grad():
+        for _ in range(5):
+            policy(batch.clone(False))
+        t0 = time.perf_counter()
+        for _ in range(50):
+            policy(batch.clone(False))
+    forward_ms = (time.perf_counter() - t0) / 50 * 1e3
+
+    seeds = list(range(task.eval_seed, task.eval_seed + args.episodes))
+    rates: dict[str, list[float]] = {"parallel": [], "serial": []}
+    startup: dict[str, list[float]] = {"parallel": [], "serial": []}
+    for _ in range(args.rounds):
+        for backend in rates:
+            evaluator = Evaluator(suite, EvalConfig(num_workers=2, backend=backend, progress=False,
+                                                    temporal_ensemble=args.temporal_ensemble,
+                                                    steps_per_chunk=4))
+            t0 = time.perf_counter()
+            evaluator.run_episodes(policy, task, seeds)
+            total = time.perf_counter() - t0
+            rates[backend].append(evaluator.steps / (total - evaluator.startup_s))
+            startup[backend].append(evaluator.startup_s)
+    out = {
+        "task": task.name,
+        "episodes": args.episodes,
+        "temporal_ensemble": args.temporal_ensemble,
+        "policy_forward_ms_batch2": round(forward_ms, 2),
+        "steps_per_s_parallel": round(statistics.median(rates["parallel"]), 1),
+        "steps_per_s_serial": round(statistics.median(rates["serial"]), 1),
+        "startup_s_parallel": round(statistics.median(startup["parallel"]), 2),
+        "startup_s_serial": round(statistics.median(startup["serial"]), 2),
+        "parallel_over_serial": round(statistics.median(rates["parallel"]) / statistics.median(rates["serial"]), 3),
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

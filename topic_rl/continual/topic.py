@@ -1,0 +1,223 @@
+"""TOPIC (TSP + CES) and its ablation TSP (no CES), through the common strategy interface.
+
+Training follows the paper's three stages (SPEC.md 4):
+
+1. base session, multi-task: the backbone R and ``W_base`` (the plain base policy, shared
+   with every other method);
+2. still in session 0, per base task ``i``, R frozen: that task's prompts ``P_i`` and head
+   ``W_i`` (from ``W_base``) on its own demos; its node (descriptor, ``W_i``) joins the task
+   relation graph. A learnable projection h (linear/MLP) is trained here and then frozen;
+3. each incremental session, R frozen: the new task's prompts and head on its few shots,
+   then its node.
+
+Which head acts (our reading of the paper, whose eq. 4 uses one updated policy for every
+task): after session 0 each base task uses its own ``(P_i, W_i)``; after session ``j >= 1``
+every seen task uses one head with its own prompts. ``topic`` makes that head the CES merge
+``W_hat_j`` and starts the next task's head from it; ``tsp`` (the ablation) uses the newest
+trained ``W_j`` and fine-tunes it onward. The task, and so its prompts, is found from the
+instruction only (:class:`~topic_rl.modules.tsp.InstructionTaskLookup`).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import replace
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from topic_rl.continual.base import Strategy
+from topic_rl.continual.ces import TaskRelationGraph
+from topic_rl.continual.trainer import BCTrainer
+from topic_rl.data.buffers import SessionPartition
+from topic_rl.modules.policy import ACTION_KEY, instructions_of, policy_weights, policy_width
+from topic_rl.modules.tsp import (
+    InstructionTaskLookup,
+    PromptFusion,
+    TaskSpecificPrompts,
+    add_task_prompts,
+)
+
+TASK_KEY = "task_index"
+
+
+def load_weights(module: nn.Module, weights: TensorDict) -> None:
+    """Copy ``weights`` (a TensorDict of ``module``'s parameters) into ``module`` in place."""
+    module.load_state_dict(dict(weights.flatten_keys(".").items()))
+
+
+class PerTaskHead(nn.Module):
+    """One action head per task index: each sample goes through its own task's head."""
+
+    def __init__(self, heads: list[nn.Module]):
+        super().__init__()
+        self.heads = nn.ModuleList(heads)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        out = None
+        for t in task.unique().tolist():
+            sel = task == t
+            chunk = self.heads[t](x[sel], mask[sel])
+            if out is None:
+                out = chunk.new_zeros(*task.shape, *chunk.shape[1:])
+            out[sel] = chunk
+        return out
+
+
+class TSP(Strategy):
+    """Task-specific prompts without CES (see module docstring).
+
+    Args:
+        num_prompts: n, prompts per task.
+        projection: h, ``"avg"`` | ``"linear"`` | ``"mlp"``.
+        stage2_steps: BC steps per base task in stage 2 (default: the session settings').
+        descriptor_samples: samples the node descriptor is averaged over.
+        lambda1, lambda2, relation, temperature: CES settings (``topic`` only).
+    """
+
+    name = "tsp"
+    use_ces = False
+    shares_base_eval = False  # session 0 ends with stage 2: its policy is not the plain base one
+
+    def __init__(self, policy, encoder, *, num_prompts: int = 5, projection: str = "avg",
+                 stage2_steps: int | None = None, descriptor_samples: int = 512,
+                 lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
+                 temperature: float = 0.1, **kwargs):
+        super().__init__(policy, encoder, **kwargs)
+        width = policy_width(policy)
+        self.num_prompts, self.projection = num_prompts, projection
+        self.prompts = TaskSpecificPrompts(num_prompts, width, task_key=TASK_KEY)
+        self.fusion = PromptFusion(width, num_prompts, projection)
+        self.lookup = InstructionTaskLookup(instructions_of(policy), encoder, out_key=TASK_KEY)
+        self.graph = TaskRelationGraph(relation, temperature)
+        self.lambda1, self.lambda2 = lambda1, lambda2
+        self.stage2_cfg = replace(self.session_cfg, steps=stage2_steps) if stage2_steps else self.session_cfg
+        self.descriptor_samples = descriptor_samples
+        self.slots: dict[str, int] = {}
+        self.w_base: TensorDict | None = None
+        self.current: TensorDict | None = None  # the head every seen task uses (session >= 1)
+        self.sessions_done = 0
+
+    # ------------------------------------------------------------------ heads
+    def _head(self, weights: TensorDict | None = None, trainable: bool = False) -> TensorDictModule:
+        head = copy.deepcopy(policy_weights(self.policy))
+        if weights is not None:
+            load_weights(head.module, weights)
+        return head.requires_grad_(trainable)
+
+    def _task_policy(self, head: nn.Module):
+        return add_task_prompts(self.policy, self.lookup, self.prompts, self.fusion, head=head)
+
+    def _new_task(self, task) -> int:
+        slot = self.prompts.add_task()
+        self.lookup.register(slot, [task.instruction_id])
+        self.slots[task.name] = slot
+        return slot
+
+    @torch.no_grad()
+    def _descriptor(self, module, source) -> torch.Tensor:
+        batch = source.sample(max(self.descriptor_samples, len(source.task_names)))
+        out = torch.cat([module(td.clone(False))["features", "prompts"].flatten(-2) for td in batch.tensordicts])
+        return out.mean(0)
+
+    def _train_task(self, task, source, cfg, init: TensorDict | None, train_fusion: bool, session: int) -> None:
+        """Train one task's prompts and head (R frozen), then add its node."""
+        slot = self._new_task(task)
+        head = self._head(init, trainable=True)
+        module = self._task_policy(head)
+        params = [self.prompts.task_parameters(slot), *head.parameters()]
+        if train_fusion:
+            params += list(self.fusion.parameters())
+        trainer = BCTrainer(module, cfg, params=params, logger=self.logger,
+                            log_prefix=f"session{session}/{task.name}/train", log_step_offset=self.trained_steps)
+        trainer.fit(source)
+        self.trained_steps += trainer.step
+        module.eval()
+        self.graph.add_node(task.name, self._descriptor(module, source), TensorDict.from_module(head.module))
+
+    # ------------------------------------------------------------------ session hooks
+    def fit(self, session, checkpoint=None) -> dict:
+        if session.index == 0:
+            return super().fit(session, checkpoint)  # stage 1: the plain base policy
+        for task in session.new_tasks:  # stage 3
+            self._freeze_backbone()
+            self._train_task(task, session.partition, self.session_cfg, self.current, False, session.index)
+        return {}
+
+    def end_session(self, session) -> None:
+        if session.index == 0:  # stage 2, on every base task
+            self.w_base = TensorDict.from_module(policy_weights(self.policy).module).detach().clone()
+            self._freeze_backbone()
+            part = session.partition
+            for task in session.new_tasks:
+                view = SessionPartition(0, {task.name: part.task_buffer(task.name)})
+                self._train_task(task, view, self.stage2_cfg, self.w_base, self.projection != "avg", 0)
+            self.fusion.requires_grad_(False)
+            self.current = self.w_base.clone()
+        else:
+            j = len(self.graph) - 1  # the node just added
+            if self.use_ces:
+                self.current = self.graph.merged_weights(j, self.w_base, self.lambda1, self.lambda2)
+            else:
+                self.current = self.graph.weights[j].clone()
+        self.sessions_done = session.index + 1
+        self.policy.eval()
+
+    def _freeze_backbone(self) -> None:
+        for p in self.policy.parameters():
+            p.requires_grad_(False)
+
+    def eval_policy(self) -> nn.Module:
+        if self.sessions_done <= 1:  # after session 0: each base task its own head
+            base = policy_weights(self.policy)
+            heads = []
+            for w in self.graph.weights:
+                h = copy.deepcopy(base.module)
+                load_weights(h, w)
+                heads.append(h)
+            head = TensorDictModule(PerTaskHead(heads), in_keys=[*base.in_keys, TASK_KEY], out_keys=[ACTION_KEY])
+        else:
+            head = self._head(self.current)
+        return self._task_policy(head).eval()
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "prompts": self.prompts.state_dict(),
+                "fusion": self.fusion.state_dict(), "lookup": self.lookup.state_dict(),
+                "graph": self.graph.state_dict(), "slots": dict(self.slots),
+                "w_base": None if self.w_base is None else self.w_base.to_dict(),
+                "current": None if self.current is None else self.current.to_dict(),
+                "sessions_done": self.sessions_done}
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self.prompts.load_state_dict(state["prompts"])
+        self.fusion.load_state_dict(state["fusion"])
+        self.lookup.load_state_dict(state["lookup"])
+        self.graph.load_state_dict(state["graph"])
+        self.slots = dict(state["slots"])
+        self.w_base = None if state["w_base"] is None else TensorDict(state["w_base"], [])
+        self.current = None if state["current"] is None else TensorDict(state["current"], [])
+        self.sessions_done = int(state["sessions_done"])
+        if self.sessions_done:
+            self._freeze_backbone()
+            self.fusion.requires_grad_(False)
+
+    def describe(self) -> dict:
+        out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
+               "stage2_steps": self.stage2_cfg.steps}
+        if self.use_ces:
+            out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation)
+        return out
+
+
+class TOPIC(TSP):
+    """TSP + CES: the merged head ``W_hat_j`` acts for every seen task (see module docstring)."""
+
+    name = "topic"
+    use_ces = True
+
+
+__all__ = ["TOPIC", "TSP", "PerTaskHead", "load_weights"]

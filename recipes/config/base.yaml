@@ -27,6 +27,8 @@ eval:
   steps_per_chunk: 4
   temporal_ensemble: true   # measured better than 4-step receding horizon on mini (BENCHMARKS.md)
   backend: serial        # measured faster than one process per env on 2 cores (BENCHMARKS.md)
+  video_dir: null        # a folder: record the first episodes of each task as mp4
+  video_episodes: 1
 logger:
   backend: wandb         # wandb (offline unless WANDB_API_KEY is set) | csv | ""
   project: topic-rl

@@ -12,3 +12,4 @@ session:
 eval:
   episodes: 5
   repeats: 1
+out_root: outputs/demo/${suite}

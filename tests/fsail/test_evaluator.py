@@ -76,3 +76,17 @@ def test_receding_horizon_and_ensembling():
     first = ens.act(policy, td)[0, 0].item()  # only the newest prediction: 10
     second = ens.act(policy, td)[0, 0].item()  # mean of 11 (made at t0) and 20 (at t1)
     assert first == 10.0 and second == pytest.approx(15.5)
+
+
+def test_record_video_of_a_scripted_replay(demo_cache, tiny_suite, tmp_path):
+    import imageio.v2 as imageio
+
+    task = tiny_suite.task("PickCube")
+    demos = load_demos(demo_entry(task, demo_cache))
+    seed = int(demos["seed"][0])
+    replay = ScriptedReplay(demos, task.max_episode_steps, 7)
+    evaluator = Evaluator(tiny_suite, EvalConfig(num_workers=1, progress=False))
+    path = tmp_path / "videos" / "pick.mp4"
+    assert evaluator.record_video(replay, task, seed, path)  # the demo succeeds on camera too
+    frames = imageio.mimread(path)
+    assert len(frames) > 5 and frames[0].ndim == 3 and frames[0].std() > 1

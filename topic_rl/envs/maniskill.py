@@ -283,6 +283,14 @@ class ManiSkillEnv(EnvBase):
         # (ParallelEnv.set_seed gives each worker its own seed.)
         self._pending_seed = seed
 
+    def render(self) -> torch.Tensor:
+        """The current frame ``[H, W, 3]`` uint8 (needs ``render_mode="rgb_array"``)."""
+        frame = self._env.render()
+        if frame is None:
+            raise RuntimeError(f"{self.env_id}: no frame; build the env with render_mode='rgb_array'")
+        frame = torch.as_tensor(frame)
+        return frame[0] if frame.dim() == 4 else frame
+
     def close(self, *, raise_if_closed: bool = True) -> None:
         env = getattr(self, "_env", None)
         if env is not None:

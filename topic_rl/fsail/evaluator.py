@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -46,6 +47,8 @@ class EvalConfig:
     ensemble_decay: float = 0.01  # ACT's m in exp(-m * i)
     action_key: str = "action_chunk"
     backend: str = "parallel"  # "parallel": one process per worker; "serial": all in this one
+    video_dir: str | None = None  # record videos of the first episodes of each task here
+    video_episodes: int = 1
     progress: bool = True
 
 
@@ -169,13 +172,48 @@ class Evaluator:
             env.close()
         return results
 
+    def record_video(self, policy, task: TaskSpec, seed: int, path) -> bool:
+        """Play one episode with rendering and write it as an mp4; returns its success.
+
+        The episode is the same one :meth:`run_episodes` plays for ``seed``.
+        """
+        import imageio.v2 as imageio
+
+        from topic_rl.envs.factory import make_env
+
+        env = make_env(task, self.suite, render_mode="rgb_array")
+        executor = ChunkExecutor(1, self.cfg)
+        frames, success = [], False
+        try:
+            td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
+            frames.append(env.render().numpy())
+            while True:
+                action = executor.act(policy, td.unsqueeze(0))[0]
+                nxt = env.step(td.set("action", action))["next"]
+                frames.append(env.render().numpy())
+                success |= bool(nxt["success"])
+                if bool(nxt["done"]):
+                    break
+                td = nxt
+        finally:
+            env.close()
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        imageio.mimsave(path, frames, fps=20)
+        return success
+
     def evaluate(self, policy, tasks) -> TensorDict:
         """Success rate per repeat for each task: ``{task name: [repeats]}``.
 
-        All repeats of a task run on one set of envs (started once per task).
+        All repeats of a task run on one set of envs (started once per task). With
+        ``video_dir`` set, the first ``video_episodes`` evaluation episodes of each task are
+        also recorded there (``<task>_seed<seed>.mp4``).
         """
         out = {}
         for task in tasks:
+            if self.cfg.video_dir:
+                for seed in self.seeds(task, 0)[: self.cfg.video_episodes]:
+                    self.record_video(policy, task, seed, Path(self.cfg.video_dir) / f"{task.name}_seed{seed}.mp4")
             repeats = self.cfg.repeats or task.eval_repeats
             seeds = [s for r in range(repeats) for s in self.seeds(task, r)]
             success = self.run_episodes(policy, task, seeds).float()

@@ -24,7 +24,7 @@ from torch import nn
 
 from topic_rl.modules.heads import ChunkActionHead
 from topic_rl.modules.text import FrozenTextEncoder, InstructionTable
-from topic_rl.modules.tokenizers import LanguageProjection, StateDictTokenizer
+from topic_rl.modules.tokenizers import LanguageProjection, RGBDTokenizer, StateDictTokenizer
 from topic_rl.modules.transformer import MultiViewTransformer
 
 ACTION_KEY = "action_chunk"
@@ -43,12 +43,23 @@ def make_policy(
     max_tokens: int = 16,
     max_entry_dim: int = 32,
     obs_noise: float = 0.0,
+    cameras: Sequence[str] | None = None,
+    image_size: tuple[int, int] = (128, 128),
+    patch_size: int = 16,
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
-    (written by a prompt module placed before the MVTE); ``None`` is the plain policy."""
-    tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise)
-    tokenizer.register_names(state_entries, encoder)
+    (written by a prompt module placed before the MVTE); ``None`` is the plain policy.
+
+    ``cameras`` switches the observation tokenizer to :class:`RGBDTokenizer` (``rgbd``
+    observations, those cameras at ``image_size``); ``state_entries`` are then its
+    proprioception entries."""
+    if cameras:
+        tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim)
+        tokenizer.state.register_names(state_entries, encoder)
+    else:
+        tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise)
+        tokenizer.register_names(state_entries, encoder)
     mvte_in = [("language", "tokens"), ("language", "mask"), ("obs_tokens", "tokens"),
                ("obs_tokens", "mask")] + ([prompt_key] if prompt_key is not None else [])
     return TensorDictSequential(
@@ -113,4 +124,6 @@ def state_tokenizer(policy: TensorDictSequential) -> StateDictTokenizer:
     for module in policy.module:
         if isinstance(module.module, StateDictTokenizer):
             return module.module
+        if isinstance(module.module, RGBDTokenizer):
+            return module.module.state
     raise ValueError("this policy has no StateDictTokenizer")

@@ -4,6 +4,8 @@
   ``extra/tcp_pose``, ...). Token = a shared projection of the zero-padded value plus a
   projection of the frozen text embedding of the entry's *name*, so a new task's new entries
   get meaningful tokens with no new parameters (register their names first).
+- :class:`RGBDTokenizer` (the GPU path): patch tokens per camera plus a view embedding,
+  plus proprioception tokens from a :class:`StateDictTokenizer`.
 - :class:`LanguageProjection`: frozen instruction token embeddings -> width C.
 
 Example:
@@ -22,7 +24,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -140,6 +142,81 @@ class StateDictTokenizer(nn.Module):
         tokens = self.value_proj(values) + self.name_proj(names)
         mask = torch.ones(tokens.shape[:-1], dtype=torch.bool, device=tokens.device)
         return tokens, mask
+
+
+IMAGE_GROUPS = ("sensor_data", "sensor_param")
+
+
+class RGBDTokenizer(nn.Module):
+    """Multi-view RGB-D tokens: patch tokens of every camera plus a view embedding, then
+    proprioception (every non-camera state entry) as :class:`StateDictTokenizer` tokens.
+
+    Each camera's ``rgb`` (uint8, ``[*B, H, W, 3]``) and ``depth`` (ManiSkill's int16
+    millimetres, ``[*B, H, W, 1]``) are stacked into 4 channels (rgb / 255, depth in metres)
+    and cut into ``patch_size`` patches by one shared strided convolution; every patch gets a
+    learned position embedding and its camera's view embedding.
+
+    Args:
+        width: token width C.
+        cameras: camera names under ``sensor_data`` (their order fixes the view embeddings).
+        image_size: ``(H, W)`` of the cameras.
+        patch_size: square patch side, dividing H and W.
+        max_entry_dim: as :class:`StateDictTokenizer`, for the proprioception entries.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> tok = RGBDTokenizer(32, ["base_camera"], (64, 64), patch_size=16)
+        >>> cam = {"rgb": torch.zeros(2, 64, 64, 3, dtype=torch.uint8),
+        ...        "depth": torch.zeros(2, 64, 64, 1, dtype=torch.int16)}
+        >>> obs = TensorDict({"sensor_data": {"base_camera": cam}}, [2])
+        >>> tok(obs)[0].shape  # 16 patches, no proprioception entry
+        torch.Size([2, 16, 32])
+    """
+
+    def __init__(self, width: int, cameras: Sequence[str], image_size: tuple[int, int],
+                 patch_size: int = 16, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
+                 depth_scale: float = 1e-3):
+        super().__init__()
+        h, w = image_size
+        if h % patch_size or w % patch_size:
+            raise ValueError(f"patch_size={patch_size} must divide the image size {image_size}")
+        self.cameras, self.image_size, self.depth_scale = tuple(cameras), (h, w), depth_scale
+        self.patch = nn.Conv2d(4, width, patch_size, stride=patch_size)
+        self.position = nn.Parameter(torch.zeros((h // patch_size) * (w // patch_size), width))
+        self.view = nn.Parameter(torch.zeros(len(self.cameras), width))
+        nn.init.normal_(self.position, std=0.02)
+        nn.init.normal_(self.view, std=0.02)
+        self.state = StateDictTokenizer(width, max_entry_dim, text_dim)
+
+    def _camera_tokens(self, data: TensorDictBase, batch_dims: int) -> torch.Tensor:
+        tokens = []
+        for i, name in enumerate(self.cameras):
+            if name not in data.keys():
+                raise KeyError(f"camera {name!r} not in the observation (it has "
+                               f"{sorted(data.keys())}); build the tokenizer with those cameras")
+            cam = data.get(name)
+            rgb = cam.get("rgb").float() / 255.0
+            depth = cam.get("depth").float() * self.depth_scale
+            if tuple(rgb.shape[-3:-1]) != self.image_size:
+                raise ValueError(f"camera {name!r} gives {tuple(rgb.shape[-3:-1])} images, the "
+                                 f"tokenizer was built for {self.image_size}")
+            x = torch.cat([rgb, depth], -1)  # [*B, H, W, 4]
+            batch = x.shape[:batch_dims]
+            x = x.reshape(-1, *x.shape[-3:]).permute(0, 3, 1, 2)
+            t = self.patch(x).flatten(2).transpose(1, 2) + self.position + self.view[i]
+            tokens.append(t.reshape(*batch, *t.shape[1:]))
+        return torch.cat(tokens, -2)
+
+    def forward(self, observation: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Tokens ``[*B, cameras * patches + entries, C]`` and mask."""
+        images = self._camera_tokens(observation.get("sensor_data"), observation.batch_dims)
+        proprio = observation.exclude(*IMAGE_GROUPS)
+        if not list(proprio.keys(True, True)):
+            tokens = images
+        else:
+            tokens = torch.cat([images, self.state(proprio)[0]], -2)
+        return tokens, torch.ones(tokens.shape[:-1], dtype=torch.bool, device=tokens.device)
 
 
 class LanguageProjection(nn.Module):

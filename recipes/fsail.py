@@ -25,6 +25,10 @@ from utils import bc_config, config_hash, make_cfg_policy, make_logger, make_sui
 
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 
+# ablation configs pair lambda2 = 1 - lambda1 (paper Table 5)
+if not OmegaConf.has_resolver("one_minus"):
+    OmegaConf.register_new_resolver("one_minus", lambda x: round(1.0 - float(x), 10))
+
 
 def run(cfg: DictConfig) -> float:
     """Run (or resume) one job; returns its Average Acc. (for Hydra sweepers)."""
@@ -36,7 +40,7 @@ def run(cfg: DictConfig) -> float:
 
     torch.set_num_threads(1)
     out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    suite = make_suite(cfg.suite)
+    suite = make_suite(cfg.suite, cfg.get("base_tasks"))
     encoder = FrozenTextEncoder()
     policy = make_cfg_policy(cfg, suite, encoder)
     logger = make_logger(cfg, out, f"{cfg.method.name}-{suite.name}-{cfg.shots}shot-seed{cfg.seed}")
@@ -47,7 +51,9 @@ def run(cfg: DictConfig) -> float:
                          memory_per_task=strategy.memory_per_task, access=strategy.access)
     evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval)))
     suite_text = Path(suite.path).read_text()
-    base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{config_hash(suite_text, cfg.seed, cfg.policy, cfg.train)}"
+    extra = [cfg.base_tasks] if cfg.get("base_tasks") else []
+    base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)
+    base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
     identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root")])
     result = run_fsail(strategy, stream, evaluator, out_dir=out, logger=logger, base_dir=base_dir,
                        run_info={"config": OmegaConf.to_container(cfg, resolve=True),

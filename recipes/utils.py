@@ -10,13 +10,15 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 
 
-def make_suite(name: str):
+def make_suite(name: str, base_tasks: int | None = None):
+    """``envs/<name>.yaml`` or a path; ``base_tasks`` keeps only the first k base tasks."""
     from topic_rl.envs import load_suite
 
     path = Path(name)
     if not path.suffix:
         path = REPO / "envs" / f"{name}.yaml"
-    return load_suite(path)
+    suite = load_suite(path)
+    return suite.with_base_tasks(base_tasks) if base_tasks else suite
 
 
 def make_cfg_policy(cfg, suite, encoder, state_entries=()):

@@ -8,6 +8,7 @@ defaults:
 suite: mini              # envs/<suite>.yaml, or a path
 shots: 1                 # demos per incremental task
 seed: 0                  # training seed: shots drawn, batches, initialisation
+base_tasks: null         # keep only the first k base tasks (the base-task ablation); null: all
 out_root: outputs/fsail/${suite}
 policy:
   width: 128

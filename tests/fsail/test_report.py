@@ -50,3 +50,16 @@ def test_tables_and_files(tmp_path):
     (tmp_path / "bad" / "results.json").write_text("{not json")
     with pytest.raises(ValueError, match="bad/results.json: not valid JSON"):
         load_results(tmp_path)
+
+
+def test_ablation_table_groups_by_method_and_value():
+    from topic_rl.fsail.report import ablation_table
+
+    runs = []
+    for lam, acc in ((0.2, 0.6), (0.5, 0.4), (0.2, 0.8)):
+        r = _result("topic", 0, [[acc, acc, None], [acc, acc, acc]])
+        r["config"] = {"method": {"options": {"lambda1": lam}}}
+        runs.append(r)
+    table = ablation_table(runs, "method.options.lambda1", "t")
+    assert "| topic | 0.2 | 70.0 ± 10.0 (n=2) |" in table
+    assert "| topic | 0.5 | 40.0 ± 0.0 (n=1) |" in table

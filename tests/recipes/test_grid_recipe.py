@@ -26,6 +26,23 @@ def test_grid_runs_methods_and_writes_the_report(tmp_path, tiny_suite_path, demo
     assert len(bases) == 1  # trained once, shared by both methods
     report = out / "report"
     for name in ("sessions_tiny_1shot.md", "sessions_tiny_1shot.tex", "curves_tiny_1shot.png",
-                 "tasks_tiny_1shot_finetune.md", "heatmap_tiny_1shot_topic.png", "summary.json"):
+                 "tasks_tiny_1shot_finetune.md", "heatmap_tiny_1shot_topic.png", "summary.json",
+                 "similarity_tiny_1shot_topic.png"):
         assert (report / name).is_file(), name
     assert "| finetune |" in proc.stdout and "Average Acc." in proc.stdout
+
+
+def test_lambda_ablation_recipe_pairs_lambdas_and_writes_its_table(tmp_path, tiny_suite_path, demo_cache):
+    env = {**os.environ, "TOPIC_RL_CACHE": str(demo_cache), "TQDM_DISABLE": "1"}
+    out = tmp_path / "ablation"
+    cmd = [sys.executable, "recipes/ablation.py", "--config-name", "ablation_lambda", f"suite={tiny_suite_path}",
+           f"out_root={out}", "method.options.lambda1=0.2,0.5", "shots=1", "train.steps=10",
+           "train.batch_size=16", "session.steps=5", "session.batch_size=8", "policy.width=32",
+           "policy.depth=1", "eval.episodes=1", "eval.repeats=1", "eval.num_workers=1", "logger.backend="]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for lam, other in (("0.2", 0.8), ("0.5", 0.5)):
+        result = json.loads((out / f"lambda1={lam}" / "1shot" / "seed0" / "results.json").read_text())
+        assert result["strategy"]["lambda1"] == float(lam) and result["strategy"]["lambda2"] == other
+    table = (out / "report" / "ablation.md").read_text()
+    assert "| topic | 0.2 |" in table and "| topic | 0.5 |" in table

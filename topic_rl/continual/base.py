@@ -125,6 +125,10 @@ class Strategy:
         self.policy.load_state_dict(state["policy"])
         self.trained_steps = int(state.get("trained_steps", 0))
 
+    def extras(self) -> dict:
+        """Method-specific results for ``results.json`` (JSON-able), e.g. TOPIC's graph."""
+        return {}
+
     def describe(self) -> dict:
         """What a report records about the method."""
         return {"name": self.name, "memory_per_task": self.memory_per_task, "access": self.access,

@@ -205,6 +205,13 @@ class TSP(Strategy):
             self._freeze_backbone()
             self.fusion.requires_grad_(False)
 
+    def extras(self) -> dict:
+        """The task relation graph: node names and their prompt-descriptor cosine similarities."""
+        if not len(self.graph):
+            return {}
+        return {"graph_nodes": list(self.graph.names),
+                "prompt_similarity": self.graph.similarity_matrix().tolist()}
+
     def describe(self) -> dict:
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
                "stage2_steps": self.stage2_cfg.steps}

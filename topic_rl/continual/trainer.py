@@ -16,7 +16,6 @@ Example:
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,6 +25,7 @@ from torch import nn
 from torchrl.objectives import BCLoss
 from tqdm import tqdm
 
+from topic_rl.io import atomic_save
 from topic_rl.modules.policy import ACTION_KEY
 
 
@@ -139,11 +139,7 @@ class BCTrainer:
 
     def save(self, path: str | Path) -> None:
         """Atomic: a checkpoint is either the old one or the new one, never half-written."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, path)
+        atomic_save(self.state_dict(), path)
 
     def load(self, path: str | Path) -> None:
         try:

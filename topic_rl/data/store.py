@@ -29,6 +29,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from topic_rl.data.version import DEMO_FORMAT_VERSION
+from topic_rl.io import atomic_write_text
 
 MANIFEST = "topic_rl_demos.json"
 
@@ -43,12 +44,7 @@ def cache_root() -> Path:
 
 
 def _atomic_write_json(path: Path, payload: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(payload, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(payload, indent=1, sort_keys=True))
 
 
 def read_manifest(entry: Path) -> dict | None:

@@ -17,7 +17,7 @@ Example:
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -121,6 +121,18 @@ class Suite:
             if t.name == name or t.env_id == name:
                 return t
         raise KeyError(f"{self.path}: no task {name!r}; tasks are {[t.name for t in self.tasks]}")
+
+    def with_base_tasks(self, count: int) -> Suite:
+        """The same suite with only its first ``count`` base tasks (the base-task ablation).
+
+        Instruction indices are unchanged, so demos, policies and tables still line up.
+        """
+        base = self.base_tasks
+        if not 0 < count <= len(base):
+            raise ValueError(f"{self.path}: base_tasks={count} must be in [1, {len(base)}]")
+        keep = {t.name for t in base[:count]}
+        tasks = tuple(t for t in self.tasks if t.split != "base" or t.name in keep)
+        return replace(self, tasks=tasks, name=f"{self.name}-base{count}")
 
     def task_of_instruction(self, instruction_id: int) -> TaskSpec:
         """The task an instruction (main or paraphrase) belongs to."""

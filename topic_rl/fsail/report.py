@@ -199,6 +199,32 @@ def plot_heatmap(runs: list[dict], path: Path, title: str) -> Path:
     return path
 
 
+def plot_similarity(result: dict, path: Path, title: str) -> Path:
+    """The prompt-similarity heatmap between every task's node (the paper's Fig. 6)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    names = result["extras"]["graph_nodes"]
+    sim = np.array(result["extras"]["prompt_similarity"])
+    fig, ax = plt.subplots(figsize=(1.5 + 0.5 * len(names), 1.2 + 0.5 * len(names)))
+    im = ax.imshow(sim, vmin=-1, vmax=1, cmap="coolwarm")
+    for i in range(len(names)):
+        for j in range(len(names)):
+            ax.text(j, i, f"{sim[i, j]:.2f}", ha="center", va="center", fontsize=6)
+    ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=7)
+    ax.set_yticks(range(len(names)), names, fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.colorbar(im, ax=ax, label="cosine similarity of prompt descriptors")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def write_report(root: str | Path, out: str | Path | None = None, baseline: str = "finetune") -> list[Path]:
     """Tables and plots for every (suite, shots) under ``root``; returns the files written."""
     root = Path(root)
@@ -227,11 +253,70 @@ def write_report(root: str | Path, out: str | Path | None = None, baseline: str 
                 written.append(out / f"tasks_{tag}_{method}.{ext}")
                 written[-1].write_text(text)
             written.append(plot_heatmap(runs[method], out / f"heatmap_{tag}_{method}.png", ttitle))
+            graphs = [r for r in runs[method] if (r.get("extras") or {}).get("prompt_similarity")]
+            if graphs:  # the first seed's graph
+                written.append(plot_similarity(graphs[0], out / f"similarity_{tag}_{method}.png",
+                                               f"{suite}, {shots}-shot, {method}: prompt similarity "
+                                               f"(seed {graphs[0]['seed']})"))
     written.append(out / "report.md")
     written[-1].write_text("\n".join(markdown))
     written.append(out / "summary.json")
     written[-1].write_text(json.dumps(summaries, indent=1, default=str))
     return written
+
+
+def _config_value(result: dict, key: str):
+    value = result.get("config") or {}
+    for part in key.split("."):
+        value = value.get(part) if isinstance(value, dict) else None
+    return value
+
+
+def _sortable(value):
+    return (0, value, "") if isinstance(value, (int, float)) else (1, 0, str(value))
+
+
+def ablation_table(results: list[dict], key: str, title: str) -> str:
+    """Average Acc. (percent, mean ± std over seeds) per method and value of config ``key``."""
+    shots = sorted({r["shots"] for r in results})
+    groups = sorted({(r["method"], _config_value(r, key)) for r in results},
+                    key=lambda g: (METHOD_ORDER.index(g[0]) if g[0] in METHOD_ORDER else 99,
+                                   _sortable(g[1])))
+    header = ["method", key, *[f"{k}-shot Average Acc." for k in shots]]
+    rows = []
+    for method, v in groups:
+        cells = []
+        for k in shots:
+            accs = [r["metrics"]["average_acc"] for r in results
+                    if r["shots"] == k and r["method"] == method and _config_value(r, key) == v]
+            cells.append(_pm(_mean_std(accs)) + (f" (n={len(accs)})" if accs else ""))
+        rows.append([method, str(v), *cells])
+    return _render(header, rows, title, latex=False)
+
+
+class AblationReportCallback(Callback):
+    """Hydra callback: the ablation table (Average Acc. per value of ``key``) after a multirun."""
+
+    def __init__(self, root: str, key: str, title: str = ""):
+        super().__init__()
+        self.root, self.key, self.title = root, key, title or f"Ablation over {key}"
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        results = load_results(self.root)
+        if not results:
+            raise FileNotFoundError(f"{self.root}: no complete results.json found")
+        table = ablation_table(results, self.key, self.title)
+        out = Path(self.root) / "report"
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "ablation.md").write_text(table)
+        paths = [out / "ablation.md"]
+        for r in results:  # the prompt-similarity heatmap of each run that has a graph
+            if (r.get("extras") or {}).get("prompt_similarity"):
+                name = f"similarity_{r['shots']}shot_{self.key.split('.')[-1]}={_config_value(r, self.key)}_seed{r['seed']}.png"
+                paths.append(plot_similarity(r, out / name, f"{r['suite']} {r['shots']}-shot, "
+                                             f"{self.key}={_config_value(r, self.key)}"))
+        print(table)
+        print("report files:\n" + "\n".join(f"  {p}" for p in paths))
 
 
 class GridReportCallback(Callback):

@@ -22,7 +22,6 @@ Example:
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -31,26 +30,13 @@ import torch
 
 from topic_rl.fsail.metrics import metrics_over_repeats
 from topic_rl.fsail.stream import FSAILStream
+from topic_rl.io import atomic_save, atomic_write_text
 
 CHECKPOINT = "checkpoint.pt"
 
 
 class RunCheckpointError(RuntimeError):
     """A run checkpoint that belongs to another run configuration."""
-
-
-def atomic_save(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _eval_fingerprint(evaluator) -> dict:
@@ -202,6 +188,7 @@ def make_result(acc: torch.Tensor, tasks, intro, stream, strategy, run_info: dic
         "acc_per_repeat": [to_list(a) for a in acc],
         "metrics": metrics_over_repeats(acc, intro) if sessions else {},
         "strategy": strategy.describe(),
+        "extras": strategy.extras(),
         "replay_memory": {"per_task": stream.memory.per_task, "episodes": memory} if memory else None,
         "config": run_info.get("config"),
         "versions": package_versions(),

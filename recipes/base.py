@@ -48,7 +48,7 @@ def main(cfg: DictConfig) -> None:
     train_s = time.time() - t0
 
     t0 = time.time()
-    evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval)))
+    evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval, resolve=True)))
     result = evaluator.evaluate(policy, suite.base_tasks)
     eval_s = time.time() - t0
     per_task = {k: {"per_repeat": v.tolist(), "mean": v.mean().item(),

@@ -46,10 +46,10 @@ def run(cfg: DictConfig) -> float:
     logger = make_logger(cfg, out, f"{cfg.method.name}-{suite.name}-{cfg.shots}shot-seed{cfg.seed}")
     strategy = make_strategy(cfg.method.name, policy, encoder, base=bc_config(cfg.train),
                              session=bc_config(cfg.session), logger=logger,
-                             **OmegaConf.to_container(cfg.method.options))
+                             **OmegaConf.to_container(cfg.method.options, resolve=True))
     stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=cfg.policy.horizon,
                          memory_per_task=strategy.memory_per_task, access=strategy.access)
-    evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval)))
+    evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval, resolve=True)))
     suite_text = Path(suite.path).read_text()
     extra = [cfg.base_tasks] if cfg.get("base_tasks") else []
     base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)

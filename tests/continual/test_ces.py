@@ -58,3 +58,11 @@ def _roundtrip(obj):
     torch.save(obj, buf)
     buf.seek(0)
     return buf
+
+
+def test_normalized_merge_is_a_weighted_average():
+    w = lambda v: TensorDict({"weight": torch.full((2,), float(v))}, [])  # noqa: E731
+    out = ces_merge(w(1), [w(1), w(1)], torch.tensor([1.0, 1.0]), w(1), 0.2, 0.8, normalize=True)
+    assert torch.allclose(out["weight"], torch.ones(2))  # equal weights stay equal
+    raw = ces_merge(w(1), [w(1), w(1)], torch.tensor([1.0, 1.0]), w(1), 0.2, 0.8)
+    assert torch.allclose(raw["weight"], torch.full((2,), 1.2))  # the paper's formula scales up

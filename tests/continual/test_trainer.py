@@ -44,3 +44,24 @@ def test_bc_reduces_loss_and_checkpoint_reloads(encoder, demo_cache, tiny_suite,
     wider = _policy(encoder, tiny_suite, entries, width=48)
     with pytest.raises(CheckpointError, match="does not fit this policy"):
         BCTrainer(wider, BCConfig(progress=False), checkpoint=ckpt)
+
+
+def test_bc_on_two_pickcube_demos_succeeds_in_closed_loop(encoder, demo_cache, tiny_suite):
+    """A few hundred BC steps on the 2 tiny PickCube demos, then those demos' initial states
+    in the simulator: the policy must grasp and place the cube at least once."""
+    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.fsail.stream import FSAILStream
+
+    stream = FSAILStream(tiny_suite, shots=2, seed=0, horizon=8, root=demo_cache)
+    part = stream.session(1).partition  # PickCube, both demos
+    obs = [part.task_buffer("PickCube")[:]["observation"]]
+    torch.manual_seed(0)
+    policy = make_policy(tiny_suite.instructions, encoder, obs[0].keys(True, True), action_dim=7,
+                         horizon=8, width=64, depth=2)
+    state_tokenizer(policy).fit_normalization(obs)
+    BCTrainer(policy, BCConfig(steps=400, batch_size=64, lr=1e-3, warmup_steps=20, progress=False)).fit(part)
+    task = tiny_suite.task("PickCube")
+    seeds = sorted(set(part.task_buffer("PickCube")[:]["seed"].tolist()))
+    evaluator = Evaluator(tiny_suite, EvalConfig(num_workers=1, temporal_ensemble=True, progress=False))
+    success = evaluator.run_episodes(policy, task, seeds * 2)
+    assert success.any(), success

@@ -40,15 +40,26 @@ RELATIONS = ("similarity", "distance", "softmax")
 
 
 def ces_merge(new: TensorDictBase, previous: Sequence[TensorDictBase], relations: torch.Tensor,
-              base: TensorDictBase, lambda1: float = 0.2, lambda2: float = 0.8) -> TensorDictBase:
-    """``lambda1 * (mean_i s_i W_i + W_new) + lambda2 * W_base`` (no earlier node: mean term 0)."""
+              base: TensorDictBase, lambda1: float = 0.2, lambda2: float = 0.8,
+              normalize: bool = False) -> TensorDictBase:
+    """``lambda1 * (mean_i s_i W_i + W_new) + lambda2 * W_base`` (no earlier node: mean term 0).
+
+    The coefficients sum to ``lambda1 * (1 + mean_i s_i) + lambda2``, above 1 for positive
+    relations (the weights are scaled up); ``normalize`` divides by that sum (our option,
+    not the paper's).
+    """
     if len(previous) != len(relations):
         raise ValueError(f"{len(previous)} earlier weights but {len(relations)} relations")
     task_term = new.clone()
+    mean_relation = 0.0
     if previous:
         mixed = sum(float(s) * w for s, w in zip(relations, previous))
         task_term = task_term + mixed / len(previous)
-    return lambda1 * task_term + lambda2 * base
+        mean_relation = float(torch.as_tensor(relations).float().mean())
+    merged = lambda1 * task_term + lambda2 * base
+    if normalize:
+        merged = merged / (lambda1 * (1 + mean_relation) + lambda2)
+    return merged
 
 
 class TaskRelationGraph:
@@ -90,9 +101,10 @@ class TaskRelationGraph:
         return cos
 
     def merged_weights(self, j: int, base: TensorDictBase, lambda1: float = 0.2,
-                       lambda2: float = 0.8) -> TensorDictBase:
+                       lambda2: float = 0.8, normalize: bool = False) -> TensorDictBase:
         """``W_hat_j`` of node ``j`` from every earlier node."""
-        return ces_merge(self.weights[j], self.weights[:j], self.relations(j), base, lambda1, lambda2)
+        return ces_merge(self.weights[j], self.weights[:j], self.relations(j), base, lambda1, lambda2,
+                         normalize)
 
     def state_dict(self) -> dict:
         return {"relation": self.relation, "temperature": self.temperature, "names": list(self.names),

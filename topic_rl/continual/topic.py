@@ -74,7 +74,7 @@ class TSP(Strategy):
         projection: h, ``"avg"`` | ``"linear"`` | ``"mlp"``.
         stage2_steps: BC steps per base task in stage 2 (default: the session settings').
         descriptor_samples: samples the node descriptor is averaged over.
-        lambda1, lambda2, relation, temperature: CES settings (``topic`` only).
+        lambda1, lambda2, relation, temperature, ces_normalize: CES settings (``topic`` only).
     """
 
     name = "tsp"
@@ -84,7 +84,7 @@ class TSP(Strategy):
     def __init__(self, policy, encoder, *, num_prompts: int = 5, projection: str = "avg",
                  stage2_steps: int | None = None, descriptor_samples: int = 512,
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
-                 temperature: float = 0.1, **kwargs):
+                 temperature: float = 0.1, ces_normalize: bool = False, **kwargs):
         super().__init__(policy, encoder, **kwargs)
         width = policy_width(policy)
         self.num_prompts, self.projection = num_prompts, projection
@@ -92,7 +92,7 @@ class TSP(Strategy):
         self.fusion = PromptFusion(width, num_prompts, projection)
         self.lookup = InstructionTaskLookup(instructions_of(policy), encoder, out_key=TASK_KEY)
         self.graph = TaskRelationGraph(relation, temperature)
-        self.lambda1, self.lambda2 = lambda1, lambda2
+        self.lambda1, self.lambda2, self.ces_normalize = lambda1, lambda2, ces_normalize
         self.stage2_cfg = replace(self.session_cfg, steps=stage2_steps) if stage2_steps else self.session_cfg
         self.descriptor_samples = descriptor_samples
         self.slots: dict[str, int] = {}
@@ -159,7 +159,8 @@ class TSP(Strategy):
         else:
             j = len(self.graph) - 1  # the node just added
             if self.use_ces:
-                self.current = self.graph.merged_weights(j, self.w_base, self.lambda1, self.lambda2)
+                self.current = self.graph.merged_weights(j, self.w_base, self.lambda1, self.lambda2,
+                                                         self.ces_normalize)
             else:
                 self.current = self.graph.weights[j].clone()
         self.sessions_done = session.index + 1
@@ -216,7 +217,8 @@ class TSP(Strategy):
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
                "stage2_steps": self.stage2_cfg.steps}
         if self.use_ces:
-            out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation)
+            out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation,
+                       ces_normalize=self.ces_normalize)
         return out
 
 

@@ -96,8 +96,11 @@ def _pm(ms: tuple[float, float], latex: bool = False) -> str:
 
 
 def session_table(summary: dict, title: str, baseline: str = "finetune", latex: bool = False) -> str:
-    """Methods x sessions, Average Acc., Final Improv. (percent; ± std over training seeds)."""
+    """Methods x sessions, Average Acc., Final Improv. (percent; ± std over training seeds,
+    left out where every method has a single seed)."""
     methods = _order(summary)
+    single = all(len(s["seeds"]) == 1 for s in summary.values())
+    pm = (lambda v, latex=False: _pct(v[0])) if single else _pm  # noqa: E731
     sessions = max(len(s["per_session"]) for s in summary.values())
     header = ["Method", *[str(t) for t in range(sessions)], "Average Acc.", f"Final Improv. (vs {baseline})"]
     rows = []
@@ -106,7 +109,7 @@ def session_table(summary: dict, title: str, baseline: str = "finetune", latex: 
         label = f"{m} (reference: all data)" if s["reference"] else m
         improv = s.get("final_improv")
         improv_s = "–" if improv is None or m == baseline or s["reference"] else f"{100 * improv:+.1f}"
-        rows.append([label, *[_pm(v, latex) for v in s["per_session"]], _pm(s["average_acc"], latex), improv_s])
+        rows.append([label, *[pm(v, latex) for v in s["per_session"]], pm(s["average_acc"], latex), improv_s])
     return _render(header, rows, title, latex)
 
 
@@ -216,7 +219,7 @@ def plot_similarity(result: dict, path: Path, title: str) -> Path:
             ax.text(j, i, f"{sim[i, j]:.2f}", ha="center", va="center", fontsize=6)
     ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=7)
     ax.set_yticks(range(len(names)), names, fontsize=7)
-    ax.set_title(title, fontsize=9)
+    ax.set_title(title, fontsize=8, wrap=True)
     fig.colorbar(im, ax=ax, label="cosine similarity of prompt descriptors")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -238,7 +241,9 @@ def write_report(root: str | Path, out: str | Path | None = None, baseline: str 
         tag = f"{suite}_{shots}shot"
         summary = summarize(runs, baseline)
         summaries[tag] = summary
-        title = f"{suite}, {shots}-shot: accuracy (%) after each session, mean ± std over seeds"
+        seeds = sorted({r["seed"] for rs in runs.values() for r in rs})
+        spread = "mean ± std over seeds" if len(seeds) > 1 else f"seed {seeds[0]} only"
+        title = f"{suite}, {shots}-shot: accuracy (%) after each session, {spread}"
         md = session_table(summary, title, baseline)
         markdown.append(md)
         for ext, text in (("md", md), ("tex", session_table(summary, title, baseline, latex=True))):
@@ -256,8 +261,8 @@ def write_report(root: str | Path, out: str | Path | None = None, baseline: str 
             graphs = [r for r in runs[method] if (r.get("extras") or {}).get("prompt_similarity")]
             if graphs:  # the first seed's graph
                 written.append(plot_similarity(graphs[0], out / f"similarity_{tag}_{method}.png",
-                                               f"{suite}, {shots}-shot, {method}: prompt similarity "
-                                               f"(seed {graphs[0]['seed']})"))
+                                               f"{method} prompt similarity\n{suite} {shots}-shot, "
+                                               f"seed {graphs[0]['seed']}"))
     written.append(out / "report.md")
     written[-1].write_text("\n".join(markdown))
     written.append(out / "summary.json")
@@ -337,5 +342,9 @@ class GridReportCallback(Callback):
 
     def on_multirun_end(self, config, **kwargs) -> None:
         paths = write_report(self.root, baseline=self.baseline)
-        print((Path(self.root) / "report" / "report.md").read_text())
-        print("report files:\n" + "\n".join(f"  {p}" for p in paths))
+        for path in paths:
+            if path.name.startswith("sessions_") and path.suffix == ".md":
+                print(path.read_text())
+        out = Path(self.root) / "report"
+        print(f"report: {out / 'report.md'} (every table), {len(paths)} files in {out}: "
+              "sessions_* (Tables 1-2), tasks_* (Tables 10-11), curves_*/heatmap_*/similarity_* (PNG)")

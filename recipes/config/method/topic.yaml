@@ -9,3 +9,4 @@ options:
   lambda2: 0.8           # W_base share
   relation: similarity   # s_ij: similarity | distance | softmax
   temperature: 0.1       # softmax relation only
+  ces_normalize: false   # true: divide the merge by its coefficient sum (ours; the paper's is unnormalised)

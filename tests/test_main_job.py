@@ -1,5 +1,10 @@
-"""The main job's pieces end to end on the shipped mini suite (slow: about 2 minutes)."""
+"""The main job end to end on the shipped mini suite, at tiny sizes (slow: several minutes).
 
+The same two steps as `make demo`: the demos, then the grid recipe with the demo config
+(every method x 1 and 5 shots), only with a few training steps and one episode per task.
+"""
+
+import json
 import os
 import subprocess
 import sys
@@ -11,13 +16,23 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-def test_mini_demos_and_sessions(tmp_path):
-    env = {**os.environ, "TOPIC_RL_CACHE": str(tmp_path)}
-    for cmd in (["tools/make_demos.py", "--suite", "envs/mini.yaml"],
-                ["tools/session_summary.py", "--suite", "envs/mini.yaml"]):
-        out = subprocess.run([sys.executable, *cmd], cwd=REPO, env=env, capture_output=True,
-                             text=True, timeout=1500)
-        assert out.returncode == 0, out.stderr[-2000:]
-    assert "| 1 | StackCube | 5 |" in out.stdout  # 5-shot session 1
-    assert "| 1 | StackCube | 1 |" in out.stdout  # 1-shot session 1
-    assert len(list((tmp_path / "demos").iterdir())) == 5
+def test_mini_demos_and_grid(tmp_path):
+    env = {**os.environ, "TOPIC_RL_CACHE": str(tmp_path / "cache"), "TQDM_DISABLE": "1"}
+    out = tmp_path / "demo"
+    steps = [
+        ["tools/make_demos.py", "--suite", "envs/mini.yaml"],
+        ["recipes/grid.py", "--config-name", "demo", "suite=mini", f"out_root={out}", "train.steps=20",
+         "train.batch_size=32", "session.steps=5", "session.batch_size=16", "policy.width=32",
+         "policy.depth=1", "eval.episodes=1", "logger.backend="],
+    ]
+    for cmd in steps:
+        proc = subprocess.run([sys.executable, *cmd], cwd=REPO, env=env, capture_output=True,
+                              text=True, timeout=3000)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(list((tmp_path / "cache" / "demos").iterdir())) == 5
+    assert "mini, 1-shot: accuracy (%)" in proc.stdout and "| joint (reference: all data) |" in proc.stdout
+    for method in ("finetune", "replay", "ewc", "sprompts", "tsp", "topic", "joint"):
+        for shots in (1, 5):
+            result = json.loads((out / method / f"{shots}shot" / "seed0" / "results.json").read_text())
+            assert result["complete"] and len(result["acc_matrix"]) == 3
+    assert (out / "report" / "sessions_mini_5shot.tex").is_file()

@@ -31,7 +31,8 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
     return make_policy(suite.instructions, encoder, state_entries, action_dim=suite.action_dim,
                        horizon=cfg.policy.horizon, width=cfg.policy.width, depth=cfg.policy.depth,
                        heads=cfg.policy.heads, max_tokens=cfg.policy.max_tokens,
-                       max_entry_dim=cfg.policy.max_entry_dim, obs_noise=cfg.policy.get("obs_noise", 0.0))
+                       max_entry_dim=cfg.policy.max_entry_dim, obs_noise=cfg.policy.get("obs_noise", 0.0),
+                       head_pool=cfg.policy.get("head_pool", "mean"))
 
 
 def make_base_policy(cfg, suite, partition, encoder):

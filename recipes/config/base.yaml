@@ -10,6 +10,7 @@ policy:
   horizon: 8             # H: actions predicted per query
   max_tokens: 16         # m: language tokens per instruction
   max_entry_dim: 32
+  head_pool: mean        # mean | attention (learned token weights before the action MLP)
   obs_noise: 0.0         # std of training-time noise on normalised state values
 train:
   steps: 2000

@@ -17,6 +17,7 @@ policy:
   horizon: 8
   max_tokens: 16
   max_entry_dim: 32
+  head_pool: mean        # mean | attention (learned token weights before the action MLP)
   obs_noise: 0.0
 train:                   # the base session (shared by every method with the same settings)
   steps: 2000

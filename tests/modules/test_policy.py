@@ -151,3 +151,19 @@ def test_normalization_fits_once_and_survives_state_dict(encoder):
     a, _ = tok(obs)
     b, _ = clone(obs)
     assert torch.allclose(a, b)
+
+
+def test_attention_pooling_head_weighs_tokens():
+    from topic_rl.modules.heads import ChunkActionHead
+
+    torch.manual_seed(0)
+    head = ChunkActionHead(8, horizon=2, action_dim=3, pool="attention")
+    x = torch.randn(2, 5, 8)
+    mask = torch.tensor([[True] * 5, [True, True, False, False, False]])
+    out = head(x, mask)
+    assert out.shape == (2, 2, 3)
+    x2 = x.clone()
+    x2[1, 2:] = 100.0  # padded positions change nothing
+    assert torch.allclose(head(x2, mask)[1], out[1])
+    with pytest.raises(ValueError, match="pool must be"):
+        ChunkActionHead(8, 2, 3, pool="max")

@@ -20,17 +20,32 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * weights).sum(-2) / weights.sum(-2).clamp_min(1.0)
 
 
-class ChunkActionHead(nn.Module):
-    """Mean-pool the valid tokens, then an MLP to ``[*B, H, A]`` (deterministic BC head)."""
+def attention_pool(x: torch.Tensor, mask: torch.Tensor, score: nn.Module) -> torch.Tensor:
+    """Softmax-weighted mean of the valid positions, the weights ``score(x)`` learned."""
+    logits = score(x).squeeze(-1).masked_fill(~mask, float("-inf"))
+    return (torch.softmax(logits, -1).unsqueeze(-1) * x).sum(-2)
 
-    def __init__(self, width: int, horizon: int, action_dim: int, hidden: int = 256):
+
+class ChunkActionHead(nn.Module):
+    """Pool the valid tokens, then an MLP to ``[*B, H, A]`` (deterministic BC head).
+
+    ``pool="mean"`` averages every valid token (language and observation alike);
+    ``"attention"`` learns a score per token and takes the softmax-weighted mean.
+    """
+
+    def __init__(self, width: int, horizon: int, action_dim: int, hidden: int = 256,
+                 pool: str = "mean"):
         super().__init__()
-        self.horizon, self.action_dim = horizon, action_dim
+        if pool not in ("mean", "attention"):
+            raise ValueError(f"pool must be 'mean' or 'attention', got {pool!r}")
+        self.horizon, self.action_dim, self.pool = horizon, action_dim, pool
+        self.score = nn.Linear(width, 1) if pool == "attention" else None
         self.mlp = nn.Sequential(
             nn.LayerNorm(width), nn.Linear(width, hidden), nn.GELU(),
             nn.Linear(hidden, horizon * action_dim),
         )
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        out = self.mlp(masked_mean(features, mask))
+        pooled = masked_mean(features, mask) if self.score is None else attention_pool(features, mask, self.score)
+        out = self.mlp(pooled)
         return out.reshape(*out.shape[:-1], self.horizon, self.action_dim)

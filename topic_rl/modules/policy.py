@@ -46,6 +46,7 @@ def make_policy(
     cameras: Sequence[str] | None = None,
     image_size: tuple[int, int] = (128, 128),
     patch_size: int = 16,
+    head_pool: str = "mean",
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -72,7 +73,7 @@ def make_policy(
                          out_keys=[("obs_tokens", "tokens"), ("obs_tokens", "mask")]),
         TensorDictModule(MultiViewTransformer(width, depth, heads), in_keys=mvte_in,
                          out_keys=[("features", "x"), ("features", "mask"), ("features", "prompts")]),
-        TensorDictModule(ChunkActionHead(width, horizon, action_dim),
+        TensorDictModule(ChunkActionHead(width, horizon, action_dim, pool=head_pool),
                          in_keys=[("features", "x"), ("features", "mask")], out_keys=[ACTION_KEY]),
     )
 

@@ -1,4 +1,4 @@
-"""The main job end to end on the shipped mini suite, at tiny sizes (slow: several minutes).
+"""The main job end to end on the shipped mini suite, at tiny sizes (slow: over 10 minutes).
 
 The same two steps as `make demo`: the demos, then the grid recipe with the demo config
 (every method x 1 and 5 shots), only with a few training steps and one episode per task.
@@ -16,6 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_mini_demos_and_grid(tmp_path):
     env = {**os.environ, "TOPIC_RL_CACHE": str(tmp_path / "cache"), "TQDM_DISABLE": "1"}
     out = tmp_path / "demo"

@@ -36,10 +36,12 @@ class SPromptsPolicy(nn.Module):
         super().__init__()
         self.base, self.prompts, self.heads = base, prompts, heads
         self.keys, self.key_session = keys, key_session
+        self._backbone = TensorDictSequential(*list(base.module)[:-1])
+        self._prompted: dict[int, TensorDictSequential] = {}  # built once per slot (eval hot path)
 
     def features(self, td: TensorDictBase) -> torch.Tensor:
         """Frozen features ``[*B, C]``: the base backbone's pooled output, no prompts."""
-        out = TensorDictSequential(*list(self.base.module)[:-1])(td.clone(False))
+        out = self._backbone(td.clone(False))
         return masked_mean(out["features", "x"], out["features", "mask"])
 
     def select(self, td: TensorDictBase) -> torch.Tensor:
@@ -48,6 +50,12 @@ class SPromptsPolicy(nn.Module):
         return self.key_session[dist.argmin(-1)].reshape(td.batch_size)
 
     def prompted(self, slot: int) -> TensorDictSequential:
+        """The base policy with session ``slot + 1``'s prompts and head."""
+        if slot not in self._prompted:
+            self._prompted[slot] = self._build_prompted(slot)
+        return self._prompted[slot]
+
+    def _build_prompted(self, slot: int) -> TensorDictSequential:
         return with_prompts(self.base, [
             TensorDictModule(ConstantSlot(slot), in_keys=["instruction"], out_keys=[SLOT_KEY]),
             TensorDictModule(self.prompts, in_keys=[SLOT_KEY], out_keys=[PROMPT_KEY]),

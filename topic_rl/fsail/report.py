@@ -140,12 +140,28 @@ def _render(header: list[str], rows: list[list[str]], title: str, latex: bool) -
     return "\n".join(lines) + "\n"
 
 
-def plot_curves(summary: dict, path: Path, title: str) -> Path:
+def _pyplot():
+    """``matplotlib.pyplot`` on the file-only Agg backend (no display on these machines)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_curves(summary: dict, path: Path, title: str) -> Path:
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     for m in _order(summary):
         ps = summary[m]["per_session"]
@@ -163,20 +179,13 @@ def plot_curves(summary: dict, path: Path, title: str) -> Path:
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_heatmap(runs: list[dict], path: Path, title: str) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
+    plt = _pyplot()
     tasks = runs[0]["tasks"]
     sessions = len(runs[0]["acc_matrix"])
     grid = np.full((len(tasks), sessions), np.nan)
@@ -195,21 +204,14 @@ def plot_heatmap(runs: list[dict], path: Path, title: str) -> Path:
     ax.set_xlabel("after session")
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, label="success (%)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_similarity(result: dict, path: Path, title: str) -> Path:
     """The prompt-similarity heatmap between every task's node (the paper's Fig. 6)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
+    plt = _pyplot()
     names = result["extras"]["graph_nodes"]
     sim = np.array(result["extras"]["prompt_similarity"])
     fig, ax = plt.subplots(figsize=(1.5 + 0.5 * len(names), 1.2 + 0.5 * len(names)))
@@ -221,11 +223,7 @@ def plot_similarity(result: dict, path: Path, title: str) -> Path:
     ax.set_yticks(range(len(names)), names, fontsize=7)
     ax.set_title(title, fontsize=8, wrap=True)
     fig.colorbar(im, ax=ax, label="cosine similarity of prompt descriptors")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def write_report(root: str | Path, out: str | Path | None = None, baseline: str = "finetune") -> list[Path]:

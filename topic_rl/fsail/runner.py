@@ -40,7 +40,9 @@ class RunCheckpointError(RuntimeError):
 
 
 def _eval_fingerprint(evaluator) -> dict:
-    cfg = {k: v for k, v in asdict(evaluator.cfg).items() if k != "progress"}
+    # settings that change what is measured; progress bars and video recording do not
+    cfg = {k: v for k, v in asdict(evaluator.cfg).items()
+           if k not in ("progress", "video_dir", "video_episodes")}
     return {"eval": cfg, "suite": str(evaluator.suite.path)}
 
 

@@ -54,6 +54,12 @@ def main(cfg: DictConfig) -> None:
     per_task = {k: {"per_repeat": v.tolist(), "mean": v.mean().item(),
                     "std": v.std(unbiased=False).item()} for k, v in result.items()}
     mean = sum(t["mean"] for t in per_task.values()) / len(per_task)
+    if cfg.train_seed_episodes:
+        # the same policy from the initial states of its own training demos: the gap to the
+        # evaluation seeds separates a policy that cannot execute from one that does not generalise
+        for task in suite.base_tasks:
+            seeds = sorted(set(base.task_buffer(task.name)[:]["seed"].tolist()))[: cfg.train_seed_episodes]
+            per_task[task.name]["train_seeds"] = evaluator.run_episodes(policy, task, seeds).float().mean().item()
     report = {"suite": suite.name, "seed": cfg.seed, "mean_success": mean, "tasks": per_task,
               "train": {**train_stats, "steps": trainer.step, "seconds": train_s},
               "eval_seconds": eval_s, "config": OmegaConf.to_container(cfg)}
@@ -62,10 +68,12 @@ def main(cfg: DictConfig) -> None:
         logger.log_scalar("eval/mean_success", mean, step=trainer.step)
         for k, v in per_task.items():
             logger.log_scalar(f"eval/{k}", v["mean"], step=trainer.step)
-    print("| task | success (mean ± std over repeats) |\n| --- | --- |")
+    train_col = bool(cfg.train_seed_episodes)
+    print("| task | success (mean ± std over repeats) |" + (" on training-demo seeds |" if train_col else "")
+          + "\n| --- | --- |" + (" --- |" if train_col else ""))
     for k, v in per_task.items():
-        print(f"| {k} | {v['mean']:.2f} ± {v['std']:.2f} |")
-    print(f"| **mean** | **{mean:.2f}** |")
+        print(f"| {k} | {v['mean']:.2f} ± {v['std']:.2f} |" + (f" {v['train_seeds']:.2f} |" if train_col else ""))
+    print(f"| **mean** | **{mean:.2f}** |" + (" |" if train_col else ""))
     print(f"train {train_s:.0f} s ({train_stats['samples_per_s']:.0f} samples/s), eval {eval_s:.0f} s; "
           f"{out / 'results.json'}")
 

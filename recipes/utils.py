@@ -36,12 +36,12 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
 
 
 def make_base_policy(cfg, suite, partition, encoder):
-    """The plain policy, its state tokenizer registered and normalised on ``partition``."""
-    from topic_rl.modules.policy import state_tokenizer
+    """The plain policy, its observation (and, with ``train.action_norm``, action)
+    normalisation fitted on ``partition``."""
+    from topic_rl.continual.trainer import fit_normalization
 
-    obs = [partition.task_buffer(t)[:]["observation"] for t in partition.task_names]
-    policy = make_cfg_policy(cfg, suite, encoder, {k for o in obs for k in o.keys(True, True)})
-    state_tokenizer(policy).fit_normalization(obs)
+    policy = make_cfg_policy(cfg, suite, encoder)
+    fit_normalization(policy, partition, encoder, actions=cfg.train.get("action_norm", True))
     return policy
 
 

@@ -3,6 +3,7 @@
 #   python recipes/base.py suite=fsail15 train.steps=20000
 suite: mini              # envs/<suite>.yaml
 seed: 0
+train_seed_episodes: 10   # also roll out from this many training-demo initial states (0: skip)
 policy:
   width: 128
   depth: 3
@@ -20,6 +21,7 @@ train:
   warmup_steps: 100
   grad_clip: 1.0
   loss_function: l1
+  action_norm: true      # fit per-dimension action mean/std on the base data; the loss counts in those units
   checkpoint_every: 500
 eval:
   episodes: null         # null: the suite's eval_episodes

@@ -27,6 +27,7 @@ train:                   # the base session (shared by every method with the sam
   warmup_steps: 100
   grad_clip: 1.0
   loss_function: l1
+  action_norm: true      # fit per-dimension action mean/std on the base data; the loss counts in those units
   checkpoint_every: 500
 session:                 # every incremental session
   steps: 300

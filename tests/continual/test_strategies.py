@@ -5,7 +5,7 @@ from topic_rl.continual import MixedSource, make_strategy
 from topic_rl.continual.trainer import BCConfig
 from topic_rl.envs.factory import make_env
 from topic_rl.fsail.stream import FSAILStream
-from topic_rl.modules.policy import make_policy
+from topic_rl.modules.policy import action_head, make_policy
 from topic_rl.modules.text import FrozenTextEncoder
 
 
@@ -101,6 +101,10 @@ def test_topic_graph_merge_and_state_roundtrip(tiny_suite, demo_cache, encoder):
     hand = ces_merge(graph.weights[2], graph.weights[:2], graph.relations(2), strategy.w_base, 0.2, 0.8)
     assert all(torch.equal(strategy.current[k], hand[k]) for k in hand.keys(True, True))
     assert all(torch.equal(backbone[k], p) for k, p in strategy.policy.named_parameters())  # R frozen
+    base_head, merged_head = action_head(strategy.policy), action_head(strategy.eval_policy())
+    assert not torch.equal(base_head.action_scale, torch.ones_like(base_head.action_scale))  # fitted
+    assert torch.equal(merged_head.action_loc, base_head.action_loc)  # CES merges weights only
+    assert torch.equal(merged_head.action_scale, base_head.action_scale)
 
     obs = batch.tensordicts[0].clone()
     out = strategy.eval_policy()(obs.clone())

@@ -1,9 +1,15 @@
 import pytest
 import torch
 
-from topic_rl.continual.trainer import BCConfig, BCTrainer, CheckpointError
+from topic_rl.continual.trainer import (
+    BCConfig,
+    BCTrainer,
+    CheckpointError,
+    NormalizedActionLoss,
+    fit_normalization,
+)
 from topic_rl.data.buffers import build_session_buffers
-from topic_rl.modules.policy import make_policy, state_tokenizer
+from topic_rl.modules.policy import action_head, make_policy, state_tokenizer
 from topic_rl.modules.text import FrozenTextEncoder
 
 
@@ -65,3 +71,22 @@ def test_bc_on_two_pickcube_demos_succeeds_in_closed_loop(encoder, demo_cache, t
     evaluator = Evaluator(tiny_suite, EvalConfig(num_workers=1, temporal_ensemble=True, progress=False))
     success = evaluator.run_episodes(policy, task, seeds * 2)
     assert success.any(), success
+
+
+def test_action_normalization_fits_on_the_partition_and_the_loss_counts_in_its_units(
+        encoder, demo_cache, tiny_suite):
+    buffers = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=0, root=demo_cache)
+    part = buffers.partition(0)
+    policy = _policy(encoder, tiny_suite, ())
+    fit_normalization(policy, part, encoder, actions=True)
+    actions = torch.cat([part.task_buffer(t)[:]["action"] for t in part.task_names])
+    head = action_head(policy)
+    assert torch.allclose(head.action_loc, actions.mean(0))
+    assert torch.allclose(head.action_scale, actions.std(0).clamp_min(1e-2))
+    assert state_tokenizer(policy).names  # the partition's state entries are registered
+
+    loss = NormalizedActionLoss(head, "l1")
+    pred, target = torch.randn(5, 4, 7), torch.randn(5, 4, 7)
+    assert torch.allclose(loss(pred, target), (pred - target).abs() / head.action_scale)
+    with pytest.raises(ValueError, match="loss_function must be one of"):
+        NormalizedActionLoss(head, "huber")

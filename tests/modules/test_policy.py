@@ -167,3 +167,41 @@ def test_attention_pooling_head_weighs_tokens():
     assert torch.allclose(head(x2, mask)[1], out[1])
     with pytest.raises(ValueError, match="pool must be"):
         ChunkActionHead(8, 2, 3, pool="max")
+
+
+def test_action_normalization_maps_head_output_to_the_action_space():
+    torch.manual_seed(0)
+    head = ChunkActionHead(8, horizon=2, action_dim=3)
+    x, mask = torch.randn(4, 5, 8), torch.ones(4, 5, dtype=torch.bool)
+    raw = head(x, mask)  # identity until fitted
+    actions = torch.tensor([[0.1, -1.0, 5.0], [0.3, 1.0, 5.0], [0.2, 0.0, 5.0]])
+    head.fit_action_normalization(actions, min_std=0.5)
+    assert torch.allclose(head.action_loc, torch.tensor([0.2, 0.0, 5.0]))
+    assert torch.allclose(head.action_scale, torch.tensor([0.5, 1.0, 0.5]))  # floored at min_std
+    assert torch.allclose(head(x, mask), raw * head.action_scale + head.action_loc)
+
+    clone = ChunkActionHead(8, horizon=2, action_dim=3)
+    clone.load_state_dict(head.state_dict())  # the statistics travel with the weights
+    assert torch.equal(clone(x, mask), head(x, mask))
+    assert set(dict(head.named_buffers())) == {"action_loc", "action_scale"}
+    assert not any("action_" in k for k, _ in head.named_parameters())  # not policy weights
+    with pytest.raises(ValueError, match="dimension 3"):
+        head.fit_action_normalization(torch.zeros(5, 4))
+
+
+def test_weights_of_and_load_weights_leave_buffers_alone():
+    from topic_rl.modules.policy import load_weights, weights_of
+
+    torch.manual_seed(0)
+    head = ChunkActionHead(8, horizon=2, action_dim=3)
+    head.fit_action_normalization(torch.randn(10, 3))
+    w = weights_of(head)
+    assert set(w.keys(True, True)) == {tuple(k.split(".")) for k, _ in head.named_parameters()}
+    other = ChunkActionHead(8, horizon=2, action_dim=3)
+    other.fit_action_normalization(torch.randn(10, 3))
+    stats = other.action_loc.clone()
+    load_weights(other, 2 * w)
+    assert all(torch.equal(p, 2 * dict(head.named_parameters())[k]) for k, p in other.named_parameters())
+    assert torch.equal(other.action_loc, stats)  # a merge of weights never rescales the statistics
+    with pytest.raises(ValueError, match="do not fit"):
+        load_weights(ChunkActionHead(8, horizon=2, action_dim=3, pool="attention"), w)

@@ -14,11 +14,13 @@ def test_base_recipe_writes_results(tmp_path, tiny_suite_path, demo_cache):
     env = {**os.environ, "TOPIC_RL_CACHE": str(demo_cache), "TQDM_DISABLE": "1"}
     cmd = [sys.executable, "recipes/base.py", f"suite={tiny_suite_path}", "train.steps=5",
            "train.batch_size=16", "policy.width=32", "policy.depth=1", "eval.episodes=1",
-           "eval.repeats=1", "eval.num_workers=1", "logger.backend=csv", f"hydra.run.dir={out}"]
+           "eval.repeats=1", "eval.num_workers=1", "train_seed_episodes=1", "logger.backend=csv", f"hydra.run.dir={out}"]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads((out / "results.json").read_text())
     assert set(report["tasks"]) == {"PushCube", "PullCube"}  # the tiny suite's base tasks
     assert report["train"]["steps"] == 5 and (out / "policy.pt").is_file()
     assert 0.0 <= report["mean_success"] <= 1.0
+    assert all(0.0 <= t["train_seeds"] <= 1.0 for t in report["tasks"].values())
+    assert report["config"]["train"]["action_norm"] is True
     assert "| **mean** |" in proc.stdout

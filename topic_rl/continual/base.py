@@ -25,8 +25,13 @@ from pathlib import Path
 from tensordict import LazyStackedTensorDict
 from torch import nn
 
-from topic_rl.continual.trainer import BCConfig, BCTrainer, batch_bc_loss, make_bc_loss
-from topic_rl.modules.policy import state_tokenizer
+from topic_rl.continual.trainer import (
+    BCConfig,
+    BCTrainer,
+    batch_bc_loss,
+    fit_normalization,
+    make_bc_loss,
+)
 
 
 class MixedSource:
@@ -78,12 +83,10 @@ class Strategy:
 
     # ------------------------------------------------------------------ session hooks
     def begin_session(self, session) -> None:
-        """Register the new tasks' state entries and fit their normalisation."""
-        part = session.partition
-        obs = [part.task_buffer(t)[:]["observation"] for t in part.task_names]
-        tokenizer = state_tokenizer(self.policy)
-        tokenizer.register_names({k for o in obs for k in o.keys(True, True)}, self.encoder)
-        tokenizer.fit_normalization(obs)
+        """Register the new tasks' state entries and fit their normalisation (and, in the base
+        session, the action normalisation: later sessions keep it)."""
+        fit_normalization(self.policy, session.partition, self.encoder,
+                          actions=session.index == 0 and self.base_cfg.action_norm)
 
     def training_source(self, session):
         """What :meth:`fit` samples from (default: the session's own partition)."""

@@ -32,7 +32,14 @@ from topic_rl.continual.base import Strategy
 from topic_rl.continual.ces import TaskRelationGraph
 from topic_rl.continual.trainer import BCTrainer
 from topic_rl.data.buffers import SessionPartition
-from topic_rl.modules.policy import ACTION_KEY, instructions_of, policy_weights, policy_width
+from topic_rl.modules.policy import (
+    ACTION_KEY,
+    instructions_of,
+    load_weights,
+    policy_weights,
+    policy_width,
+    weights_of,
+)
 from topic_rl.modules.tsp import (
     InstructionTaskLookup,
     PromptFusion,
@@ -41,11 +48,6 @@ from topic_rl.modules.tsp import (
 )
 
 TASK_KEY = "task_index"
-
-
-def load_weights(module: nn.Module, weights: TensorDict) -> None:
-    """Copy ``weights`` (a TensorDict of ``module``'s parameters) into ``module`` in place."""
-    module.load_state_dict(dict(weights.flatten_keys(".").items()))
 
 
 class PerTaskHead(nn.Module):
@@ -135,7 +137,7 @@ class TSP(Strategy):
         trainer.fit(source)
         self.trained_steps += trainer.step
         module.eval()
-        self.graph.add_node(task.name, self._descriptor(module, source), TensorDict.from_module(head.module))
+        self.graph.add_node(task.name, self._descriptor(module, source), weights_of(head.module))
 
     # ------------------------------------------------------------------ session hooks
     def fit(self, session, checkpoint=None) -> dict:
@@ -148,7 +150,7 @@ class TSP(Strategy):
 
     def end_session(self, session) -> None:
         if session.index == 0:  # stage 2, on every base task
-            self.w_base = TensorDict.from_module(policy_weights(self.policy).module).detach().clone()
+            self.w_base = weights_of(policy_weights(self.policy).module)
             self._freeze_backbone()
             part = session.partition
             for task in session.new_tasks:
@@ -229,4 +231,4 @@ class TOPIC(TSP):
     use_ces = True
 
 
-__all__ = ["TOPIC", "TSP", "PerTaskHead", "load_weights"]
+__all__ = ["TOPIC", "TSP", "PerTaskHead"]

@@ -21,12 +21,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torchrl.objectives import BCLoss
 from tqdm import tqdm
 
 from topic_rl.io import atomic_save
-from topic_rl.modules.policy import ACTION_KEY
+from topic_rl.modules.heads import ChunkActionHead
+from topic_rl.modules.policy import ACTION_KEY, action_head, state_tokenizer
 
 
 @dataclass
@@ -38,14 +40,33 @@ class BCConfig:
     warmup_steps: int = 100
     grad_clip: float = 1.0
     loss_function: str = "l1"
+    action_norm: bool = True  # base session: fit the head's action normalisation on its data
     checkpoint_every: int = 500
     log_every: int = 50
     progress: bool = True
 
 
+ELEMENTWISE_LOSSES = {"l1": F.l1_loss, "l2": F.mse_loss, "mse": F.mse_loss, "smooth_l1": F.smooth_l1_loss}
+
+
+class NormalizedActionLoss:
+    """An elementwise BC loss in the head's normalised action units: each action dimension
+    counts by its spread in the training data, not by its raw range (the gripper's +-1
+    would otherwise outweigh arm deltas of a few hundredths)."""
+
+    def __init__(self, head: ChunkActionHead, loss_function: str = "l1"):
+        if loss_function not in ELEMENTWISE_LOSSES:
+            raise ValueError(f"loss_function must be one of {sorted(ELEMENTWISE_LOSSES)}, got {loss_function!r}")
+        self.head, self.fn = head, ELEMENTWISE_LOSSES[loss_function]
+
+    def __call__(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        scale = self.head.action_scale  # read at call time: follows a reloaded checkpoint
+        return self.fn(pred / scale, target / scale, reduction="none")
+
+
 def make_bc_loss(policy: nn.Module, loss_function: str = "l1") -> BCLoss:
-    """torchrl's ``BCLoss`` on action chunks, padded steps excluded."""
-    loss = BCLoss(policy, loss_function=loss_function)
+    """torchrl's ``BCLoss`` on action chunks in normalised action units, padded steps excluded."""
+    loss = BCLoss(policy, loss_function=NormalizedActionLoss(action_head(policy), loss_function))
     loss.set_keys(action=ACTION_KEY, pad_mask="action_is_pad")
     return loss
 
@@ -54,6 +75,23 @@ def batch_bc_loss(loss: BCLoss, batch) -> torch.Tensor:
     """Mean BC loss over a batch's task sub-batches (a lazy stack) or one plain batch."""
     parts = batch.tensordicts if hasattr(batch, "tensordicts") else [batch]
     return sum(loss(td)["loss_bc"] for td in parts) / len(parts)
+
+
+def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool = False) -> None:
+    """Fit ``policy``'s normalisation on ``partition``, its training data only.
+
+    Registers the partition's state entries (names embedded by ``encoder``), fits the
+    statistics of entries not fitted yet and, with ``actions``, the action head's
+    per-dimension action statistics (done once, on the base session).
+    """
+    parts = [partition.task_buffer(t)[:] for t in partition.task_names]
+    obs = [td["observation"] for td in parts]
+    tokenizer = state_tokenizer(policy)
+    if encoder is not None:
+        tokenizer.register_names({k for o in obs for k in o.keys(True, True)}, encoder)
+    tokenizer.fit_normalization(obs)
+    if actions:
+        action_head(policy).fit_action_normalization(torch.cat([td["action"] for td in parts]))
 
 
 def warmup_cosine(warmup: int, total: int):

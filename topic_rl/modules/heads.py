@@ -31,6 +31,11 @@ class ChunkActionHead(nn.Module):
 
     ``pool="mean"`` averages every valid token (language and observation alike);
     ``"attention"`` learns a score per token and takes the softmax-weighted mean.
+
+    The MLP predicts normalised actions; the head returns ``mlp * action_scale +
+    action_loc`` in the suite's action space. Both are buffers (identity until
+    :meth:`fit_action_normalization`), fixed after the fit: they are not policy weights
+    and no strategy trains or merges them.
     """
 
     def __init__(self, width: int, horizon: int, action_dim: int, hidden: int = 256,
@@ -44,8 +49,19 @@ class ChunkActionHead(nn.Module):
             nn.LayerNorm(width), nn.Linear(width, hidden), nn.GELU(),
             nn.Linear(hidden, horizon * action_dim),
         )
+        self.register_buffer("action_loc", torch.zeros(action_dim))
+        self.register_buffer("action_scale", torch.ones(action_dim))
+
+    @torch.no_grad()
+    def fit_action_normalization(self, actions: torch.Tensor, min_std: float = 1e-2) -> None:
+        """Per-dimension mean and std (floored at ``min_std``) of ``actions [N, A]``."""
+        actions = actions.reshape(-1, actions.shape[-1]).float()
+        if actions.shape[-1] != self.action_dim or len(actions) < 2:
+            raise ValueError(f"need at least 2 actions of dimension {self.action_dim}, got {tuple(actions.shape)}")
+        self.action_loc.copy_(actions.mean(0))
+        self.action_scale.copy_(actions.std(0).clamp_min(min_std))
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         pooled = masked_mean(features, mask) if self.score is None else attention_pool(features, mask, self.score)
         out = self.mlp(pooled)
-        return out.reshape(*out.shape[:-1], self.horizon, self.action_dim)
+        return out.reshape(*out.shape[:-1], self.horizon, self.action_dim) * self.action_scale + self.action_loc

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
@@ -102,6 +103,29 @@ def backbone(policy: TensorDictSequential) -> nn.ModuleList:
 def policy_weights(policy: TensorDictSequential) -> nn.Module:
     """W: the action head."""
     return policy.module[-1]
+
+
+def action_head(policy: nn.Module) -> ChunkActionHead:
+    """The first :class:`ChunkActionHead` in ``policy`` (every head of a policy shares its
+    action normalisation: later heads are copies of the base one)."""
+    for module in policy.modules():
+        if isinstance(module, ChunkActionHead):
+            return module
+    raise ValueError("this policy has no ChunkActionHead")
+
+
+def weights_of(module: nn.Module) -> TensorDict:
+    """A detached copy of ``module``'s parameters (not its buffers) as a TensorDict."""
+    return TensorDict({k: p.detach().clone() for k, p in module.named_parameters()}, []).unflatten_keys(".")
+
+
+def load_weights(module: nn.Module, weights: TensorDict) -> None:
+    """Copy ``weights`` (from :func:`weights_of` of a like module) into ``module`` in place."""
+    missing, unexpected = module.load_state_dict(dict(weights.flatten_keys(".").items()), strict=False)
+    buffers = {k for k, _ in module.named_buffers()}
+    if unexpected or set(missing) - buffers:
+        raise ValueError(f"weights do not fit {type(module).__name__}: missing "
+                         f"{sorted(set(missing) - buffers)}, unexpected {sorted(unexpected)}")
 
 
 def instructions_of(policy: TensorDictSequential) -> tuple[str, ...]:

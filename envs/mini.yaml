@@ -8,7 +8,7 @@ action_dim: 7            # pd_ee_delta_pose with the gripper: every mini task is
 defaults:
   obs_mode: state_dict
   control_mode: pd_ee_delta_pose
-  num_demos: 30            # base: demos per task
+  num_demos: 100           # base: demos per task (30 measured far worse: BENCHMARKS.md)
   demo_seed: 0
   demo_seed_budget: 300    # planner seeds 0..299 may be tried
   eval_seed: 1000000       # evaluation seeds start here: disjoint from every demo seed

@@ -12,11 +12,11 @@ policy:
   max_tokens: 16         # m: language tokens per instruction
   max_entry_dim: 32
   head_pool: mean        # mean | attention (learned token weights before the action MLP)
-  obs_noise: 0.0         # std of training-time noise on normalised state values
+  obs_noise: 0.1         # std of training-time noise on normalised state values (measured: BENCHMARKS.md)
 train:
-  steps: 2000
+  steps: 3000
   batch_size: 256
-  lr: 3.0e-4
+  lr: 1.0e-3            # measured better than 3e-4 for the base session on mini (BENCHMARKS.md)
   weight_decay: 1.0e-4
   warmup_steps: 100
   grad_clip: 1.0

@@ -6,7 +6,7 @@ defaults:
   - _self_
 suite: mini
 train:
-  steps: 1500
+  steps: 3000
 session:
   steps: 150
 eval:

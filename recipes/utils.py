@@ -41,7 +41,7 @@ def make_base_policy(cfg, suite, partition, encoder):
     from topic_rl.continual.trainer import fit_normalization
 
     policy = make_cfg_policy(cfg, suite, encoder)
-    fit_normalization(policy, partition, encoder, actions=cfg.train.get("action_norm", True))
+    fit_normalization(policy, partition, encoder, actions=bc_config(cfg.train).action_norm)
     return policy
 
 

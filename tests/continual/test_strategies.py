@@ -121,3 +121,24 @@ def test_tsp_uses_the_newest_head_without_merging(tiny_suite, demo_cache, encode
         pass
     assert all(torch.equal(strategy.current[k], strategy.graph.weights[-1][k])
                for k in strategy.current.keys(True, True))
+
+
+def test_topic_task_heads_keep_each_tasks_policy_after_its_session(tiny_suite, demo_cache, encoder):
+    strategy = _strategy("topic", tiny_suite, encoder, stage2_steps=10, task_heads=True)
+    for session in _sessions(strategy, tiny_suite, demo_cache):
+        if session.index == 0:
+            base_obs = session.partition.sample(8).tensordicts[0].clone()
+            after_base = strategy.eval_policy()(base_obs.clone())["action_chunk"]
+        else:
+            new_obs = session.partition.sample(8).tensordicts[0].clone()
+    assert len(strategy.slot_heads) == len(strategy.graph) == 3
+    policy = strategy.eval_policy()
+    # a base task still acts with its own stage-2 head: its actions did not change in session 1
+    assert torch.equal(policy(base_obs.clone())["action_chunk"], after_base)
+    # the new task acts with the CES merge, as the shared head would
+    shared = strategy._task_policy(strategy._head(strategy.current)).eval()
+    assert torch.equal(policy(new_obs.clone())["action_chunk"], shared(new_obs.clone())["action_chunk"])
+    assert not torch.equal(policy(base_obs.clone())["action_chunk"], shared(base_obs.clone())["action_chunk"])
+    again = _strategy("topic", tiny_suite, encoder, stage2_steps=10, task_heads=True)
+    again.load_state_dict(strategy.state_dict())
+    assert torch.equal(again.eval_policy()(base_obs.clone())["action_chunk"], after_base)

@@ -16,6 +16,11 @@ every seen task uses one head with its own prompts. ``topic`` makes that head th
 ``W_hat_j`` and starts the next task's head from it; ``tsp`` (the ablation) uses the newest
 trained ``W_j`` and fine-tunes it onward. The task, and so its prompts, is found from the
 instruction only (:class:`~topic_rl.modules.tsp.InstructionTaskLookup`).
+
+``task_heads=True`` (ours, not the paper's eq. 4) keeps instead the head each task got in the
+session it was learned: ``W_i`` for a base task, the merge ``W_hat_j`` (``topic``) or ``W_j``
+(``tsp``) for an incremental one. The instruction lookup that picks a task's prompts picks its
+head too, so with R frozen a seen task's policy never changes after its session.
 """
 
 from __future__ import annotations
@@ -77,6 +82,7 @@ class TSP(Strategy):
         stage2_steps: BC steps per base task in stage 2 (default: the session settings').
         descriptor_samples: samples the node descriptor is averaged over.
         lambda1, lambda2, relation, temperature, ces_normalize: CES settings (``topic`` only).
+        task_heads: keep one head per seen task instead of one shared head (module docstring).
     """
 
     name = "tsp"
@@ -86,7 +92,8 @@ class TSP(Strategy):
     def __init__(self, policy, encoder, *, num_prompts: int = 5, projection: str = "avg",
                  stage2_steps: int | None = None, descriptor_samples: int = 512,
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
-                 temperature: float = 0.1, ces_normalize: bool = False, **kwargs):
+                 temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
+                 **kwargs):
         super().__init__(policy, encoder, **kwargs)
         width = policy_width(policy)
         self.num_prompts, self.projection = num_prompts, projection
@@ -100,6 +107,8 @@ class TSP(Strategy):
         self.slots: dict[str, int] = {}
         self.w_base: TensorDict | None = None
         self.current: TensorDict | None = None  # the head every seen task uses (session >= 1)
+        self.task_heads = task_heads
+        self.slot_heads: list[TensorDict] = []  # per prompt slot: the head the task ended its session with
         self.sessions_done = 0
 
     # ------------------------------------------------------------------ heads
@@ -143,9 +152,11 @@ class TSP(Strategy):
     def fit(self, session, checkpoint=None) -> dict:
         if session.index == 0:
             return super().fit(session, checkpoint)  # stage 1: the plain base policy
-        for task in session.new_tasks:  # stage 3
-            self._freeze_backbone()
-            self._train_task(task, session.partition, self.session_cfg, self.current, False, session.index)
+        self._freeze_backbone()
+        part = session.partition
+        for task in session.new_tasks:  # stage 3, each new task on its own shots
+            view = SessionPartition(session.index, {task.name: part.task_buffer(task.name)})
+            self._train_task(task, view, self.session_cfg, self.current, False, session.index)
         return {}
 
     def end_session(self, session) -> None:
@@ -158,13 +169,15 @@ class TSP(Strategy):
                 self._train_task(task, view, self.stage2_cfg, self.w_base, self.projection != "avg", 0)
             self.fusion.requires_grad_(False)
             self.current = self.w_base.clone()
+            self.slot_heads = [w.clone() for w in self.graph.weights]
         else:
-            j = len(self.graph) - 1  # the node just added
-            if self.use_ces:
-                self.current = self.graph.merged_weights(j, self.w_base, self.lambda1, self.lambda2,
-                                                         self.ces_normalize)
-            else:
-                self.current = self.graph.weights[j].clone()
+            for j in range(len(self.slot_heads), len(self.graph)):  # this session's nodes, in order
+                if self.use_ces:
+                    self.current = self.graph.merged_weights(j, self.w_base, self.lambda1, self.lambda2,
+                                                             self.ces_normalize)
+                else:
+                    self.current = self.graph.weights[j].clone()
+                self.slot_heads.append(self.current.clone())
         self.sessions_done = session.index + 1
         self.policy.eval()
 
@@ -173,10 +186,10 @@ class TSP(Strategy):
             p.requires_grad_(False)
 
     def eval_policy(self) -> nn.Module:
-        if self.sessions_done <= 1:  # after session 0: each base task its own head
+        if self.sessions_done <= 1 or self.task_heads:  # each seen task its own head
             base = policy_weights(self.policy)
             heads = []
-            for w in self.graph.weights:
+            for w in self.slot_heads:
                 h = copy.deepcopy(base.module)
                 load_weights(h, w)
                 heads.append(h)
@@ -192,6 +205,7 @@ class TSP(Strategy):
                 "graph": self.graph.state_dict(), "slots": dict(self.slots),
                 "w_base": None if self.w_base is None else self.w_base.to_dict(),
                 "current": None if self.current is None else self.current.to_dict(),
+                "slot_heads": [w.to_dict() for w in self.slot_heads],
                 "sessions_done": self.sessions_done}
 
     def load_state_dict(self, state: dict) -> None:
@@ -203,6 +217,7 @@ class TSP(Strategy):
         self.slots = dict(state["slots"])
         self.w_base = None if state["w_base"] is None else TensorDict(state["w_base"], [])
         self.current = None if state["current"] is None else TensorDict(state["current"], [])
+        self.slot_heads = [TensorDict(w, []) for w in state["slot_heads"]]
         self.sessions_done = int(state["sessions_done"])
         if self.sessions_done:
             self._freeze_backbone()
@@ -217,7 +232,7 @@ class TSP(Strategy):
 
     def describe(self) -> dict:
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
-               "stage2_steps": self.stage2_cfg.steps}
+               "stage2_steps": self.stage2_cfg.steps, "task_heads": self.task_heads}
         if self.use_ces:
             out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation,
                        ces_normalize=self.ces_normalize)

@@ -10,3 +10,4 @@ options:
   relation: similarity   # s_ij: similarity | distance | softmax
   temperature: 0.1       # softmax relation only
   ces_normalize: false   # true: divide the merge by its coefficient sum (ours; the paper's is unnormalised)
+  task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)

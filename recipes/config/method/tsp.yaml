@@ -5,3 +5,4 @@ options:
   projection: avg        # h: avg | linear | mlp (paper Table 6)
   stage2_steps: null     # BC steps per base task in stage 2 (null: session.steps)
   descriptor_samples: 512
+  task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)

@@ -54,14 +54,18 @@ def run(cfg: DictConfig) -> float:
     extra = [cfg.base_tasks] if cfg.get("base_tasks") else []
     base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)
     base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
-    identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root")])
+    identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes")])
     result = run_fsail(strategy, stream, evaluator, out_dir=out, logger=logger, base_dir=base_dir,
                        run_info={"config": OmegaConf.to_container(cfg, resolve=True),
-                                 "identity": OmegaConf.to_container(identity, resolve=True)})
+                                 "identity": OmegaConf.to_container(identity, resolve=True)},
+                       shot_seed_episodes=cfg.shot_seed_episodes)
     m = result["metrics"]
     print(f"{cfg.method.name} {suite.name} {cfg.shots}-shot seed {cfg.seed}: per-session accuracy "
           + " ".join(f"{100 * v:.1f}" for v in m["per_session_acc"])
           + f" | Average Acc. {100 * m['average_acc']:.1f} | {out / 'results.json'}")
+    for t, rates in (result["shot_seed_success"] or {}).items():
+        print(f"session {t}, from the new tasks' own shot seeds: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in rates.items()))
     if logger is not None:
         logger.log_scalar("fsail/average_acc", m["average_acc"], step=len(m["per_session_acc"]))
     (out / "config.json").write_text(json.dumps(OmegaConf.to_container(cfg, resolve=True), indent=1))

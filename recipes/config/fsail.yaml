@@ -10,6 +10,7 @@ shots: 1                 # demos per incremental task
 seed: 0                  # training seed: shots drawn, batches, initialisation
 base_tasks: null         # keep only the first k base tasks (the base-task ablation); null: all
 out_root: outputs/fsail/${suite}
+shot_seed_episodes: 0    # >0: after each incremental session, also roll out from the new tasks' own shot seeds (diagnostic)
 policy:
   width: 128
   depth: 3

@@ -17,7 +17,7 @@ def encoder():
     return FrozenTextEncoder()
 
 
-def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, **options):
+def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, shot_seed_episodes=0, **options):
     torch.manual_seed(0)
     policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=4, width=32, depth=1)
     strategy = make_strategy(method, policy, encoder, base=BCConfig(steps=40, batch_size=32, progress=False),
@@ -27,12 +27,13 @@ def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, **o
                          access=strategy.access, root=cache)
     evaluator = Evaluator(suite, EvalConfig(episodes=1, repeats=1, num_workers=1, progress=False))
     return run_fsail(strategy, stream, evaluator, out_dir=out, base_dir=base_dir, stop_after=stop_after,
-                     run_info={"method": method})
+                     run_info={"method": method}, shot_seed_episodes=shot_seed_episodes)
 
 
 def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, demo_cache, encoder, tmp_path):
     full = _run("finetune", tiny_suite, demo_cache, encoder, tmp_path / "full")
     assert full["complete"] and len(full["acc_matrix"]) == 2
+    assert full["shot_seed_success"] is None  # the diagnostic is off by default
     assert full["acc_matrix"][0][2] is None  # PickCube unseen after session 0
     assert all(v is not None for v in full["acc_matrix"][1])
 
@@ -64,3 +65,14 @@ def test_every_method_runs_and_shares_the_base_session(method, tiny_suite, demo_
     if method == "replay":
         assert saved["replay_memory"] == {"per_task": 2, "episodes": {"PushCube": 2, "PullCube": 2}}
     assert result["acc_matrix"] == saved["acc_matrix"]
+
+
+def test_shot_seed_diagnostic_rolls_out_each_new_task_from_its_own_shots(tiny_suite, demo_cache, encoder, tmp_path):
+    part = _run("finetune", tiny_suite, demo_cache, encoder, tmp_path, stop_after=0, shot_seed_episodes=1)
+    assert part["shot_seed_success"] is None  # none after the base session
+    result = _run("finetune", tiny_suite, demo_cache, encoder, tmp_path, shot_seed_episodes=1)
+    rates = result["shot_seed_success"]
+    assert list(rates) == ["1"] and list(rates["1"]) == ["PickCube"] and rates["1"]["PickCube"] in (0.0, 1.0)
+    assert json.loads((tmp_path / "results.json").read_text())["shot_seed_success"] == rates
+    # resuming a finished run keeps it
+    assert _run("finetune", tiny_suite, demo_cache, encoder, tmp_path, shot_seed_episodes=1)["shot_seed_success"] == rates

@@ -48,8 +48,14 @@ def _eval_fingerprint(evaluator) -> dict:
 
 def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, logger=None,
               base_dir: str | Path | None = None, stop_after: int | None = None,
-              run_info: dict | None = None) -> dict:
+              run_info: dict | None = None, shot_seed_episodes: int = 0) -> dict:
     """Run (or resume) ``strategy`` on ``stream``; returns the run's result dict.
+
+    ``shot_seed_episodes`` > 0 also rolls the policy out after each incremental session from
+    the initial states of (up to that many of) each new task's own training shots: success
+    there but not on the evaluation seeds means the policy fits its demos and does not
+    generalise; failure there means it did not even fit them. Stored per session as
+    ``shot_seed_success`` (not part of the accuracy matrix).
 
     ``stop_after`` ends the run after that session (as if killed there; used by tests and
     to split long runs). ``run_info["config"]`` is stored with the result;
@@ -66,6 +72,7 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
                    "shots": stream.shots, "seed": stream.seed}
     acc = torch.full((repeats, stream.num_sessions, len(tasks)), float("nan"))
     times: list[dict] = []
+    shot_seed: dict[str, dict[str, float]] = {}  # session -> {new task: success from its shots' seeds}
     start = 0
     ckpt_path = out_dir / CHECKPOINT
     if ckpt_path.is_file():
@@ -76,6 +83,7 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
                 "or delete this one to start over")
         strategy.load_state_dict(state["strategy"])
         acc, times, start = state["acc"], state["times"], state["completed"] + 1
+        shot_seed = dict(state.get("shot_seed", {}))
         torch.set_rng_state(state["rng"])
     last = stream.num_sessions - 1 if stop_after is None else min(stop_after, stream.num_sessions - 1)
 
@@ -104,6 +112,8 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         row = _evaluate_session(strategy, evaluator, session, base)
         for name, rates in row.items():
             acc[:, t, columns[name]] = rates[:repeats]
+        if shot_seed_episodes and t > 0:
+            shot_seed[str(t)] = _shot_seed_success(strategy, evaluator, session, shot_seed_episodes)
         eval_s = time.time() - tic
         times.append({"session": t, "train_s": train_s, "eval_s": eval_s, **{
             k: v for k, v in train_stats.items() if isinstance(v, (int, float, str))}})
@@ -113,13 +123,13 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
                 logger.log_scalar(f"fsail/acc/{name}", float(acc[:, t, columns[name]].mean()), step=t)
         atomic_save({"completed": t, "acc": acc, "strategy": strategy.state_dict(),
                      "stream": stream.state_dict(), "rng": torch.get_rng_state(), "times": times,
-                     "fingerprint": fingerprint}, ckpt_path)
+                     "fingerprint": fingerprint, "shot_seed": shot_seed}, ckpt_path)
         result = make_result(acc[:, : t + 1], tasks, intro, stream, strategy, run_info, times,
-                             complete=t == stream.num_sessions - 1)
+                             complete=t == stream.num_sessions - 1, shot_seed=shot_seed)
         atomic_write_text(out_dir / "results.json", json.dumps(result, indent=1))
     if start > last:  # nothing left to run: the stored result
         result = make_result(acc[:, : last + 1], tasks, intro, stream, strategy, run_info, times,
-                             complete=last == stream.num_sessions - 1)
+                             complete=last == stream.num_sessions - 1, shot_seed=shot_seed)
     return result
 
 
@@ -128,6 +138,15 @@ def _check_memory(stream, state, path) -> None:
     if saved and saved.get("kept") != stream.memory.kept:
         raise RunCheckpointError(f"{path}: the replay memory rebuilt on resume differs from the "
                                  "one the run kept (demo cache changed?); start the run over")
+
+
+def _shot_seed_success(strategy, evaluator, session, episodes: int) -> dict[str, float]:
+    policy = strategy.eval_policy()
+    out = {}
+    for task in session.new_tasks:
+        seeds = sorted(set(session.partition.task_buffer(task.name)[:]["seed"].tolist()))[:episodes]
+        out[task.name] = evaluator.run_episodes(policy, task, seeds).float().mean().item()
+    return out
 
 
 def _evaluate_session(strategy, evaluator, session, base: Path | None) -> dict:
@@ -170,7 +189,7 @@ def _json_safe(value):
 
 
 def make_result(acc: torch.Tensor, tasks, intro, stream, strategy, run_info: dict, times: list,
-                complete: bool) -> dict:
+                complete: bool, shot_seed: dict | None = None) -> dict:
     """The ``results.json`` content of a (possibly partial) run."""
     sessions = acc.shape[1]
     mean, std = acc.mean(0), acc.std(0, unbiased=False)
@@ -191,6 +210,7 @@ def make_result(acc: torch.Tensor, tasks, intro, stream, strategy, run_info: dic
         "metrics": metrics_over_repeats(acc, intro) if sessions else {},
         "strategy": strategy.describe(),
         "extras": strategy.extras(),
+        "shot_seed_success": shot_seed or None,
         "replay_memory": {"per_task": stream.memory.per_task, "episodes": memory} if memory else None,
         "config": run_info.get("config"),
         "versions": package_versions(),

@@ -58,7 +58,7 @@ def main(cfg: DictConfig) -> None:
         # the same policy from the initial states of its own training demos: the gap to the
         # evaluation seeds separates a policy that cannot execute from one that does not generalise
         for task in suite.base_tasks:
-            seeds = sorted(set(base.task_buffer(task.name)[:]["seed"].tolist()))[: cfg.train_seed_episodes]
+            seeds = base.task_buffer(task.name).episode_seeds()[: cfg.train_seed_episodes]
             per_task[task.name]["train_seeds"] = evaluator.run_episodes(policy, task, seeds).float().mean().item()
     report = {"suite": suite.name, "seed": cfg.seed, "mean_success": mean, "tasks": per_task,
               "train": {**train_stats, "steps": trainer.step, "seconds": train_s},

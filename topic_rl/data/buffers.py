@@ -89,6 +89,10 @@ class TaskReplayBuffer(TensorDictReplayBuffer):
                 "longer accessible (FSAIL: data of an earlier session is gone)"
             )
 
+    def episode_seeds(self) -> list[int]:
+        """The environment seeds of this task's demos (each demo's initial state), ascending."""
+        return sorted(set(self[:]["seed"].tolist()))
+
     def sample(self, *args, **kwargs):
         self._check()
         return super().sample(*args, **kwargs)

@@ -144,7 +144,7 @@ def _shot_seed_success(strategy, evaluator, session, episodes: int) -> dict[str,
     policy = strategy.eval_policy()
     out = {}
     for task in session.new_tasks:
-        seeds = sorted(set(session.partition.task_buffer(task.name)[:]["seed"].tolist()))[:episodes]
+        seeds = session.partition.task_buffer(task.name).episode_seeds()[:episodes]
         out[task.name] = evaluator.run_episodes(policy, task, seeds).float().mean().item()
     return out
 

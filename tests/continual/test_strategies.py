@@ -136,9 +136,42 @@ def test_topic_task_heads_keep_each_tasks_policy_after_its_session(tiny_suite, d
     # a base task still acts with its own stage-2 head: its actions did not change in session 1
     assert torch.equal(policy(base_obs.clone())["action_chunk"], after_base)
     # the new task acts with the CES merge, as the shared head would
-    shared = strategy._task_policy(strategy._head(strategy.current)).eval()
+    shared = strategy.policy_with(strategy.current)
     assert torch.equal(policy(new_obs.clone())["action_chunk"], shared(new_obs.clone())["action_chunk"])
     assert not torch.equal(policy(base_obs.clone())["action_chunk"], shared(base_obs.clone())["action_chunk"])
     again = _strategy("topic", tiny_suite, encoder, stage2_steps=10, task_heads=True)
     again.load_state_dict(strategy.state_dict())
     assert torch.equal(again.eval_policy()(base_obs.clone())["action_chunk"], after_base)
+
+
+def test_topic_weight_scope_head_and_last_block_trains_and_merges_the_block(tiny_suite, demo_cache, encoder):
+    from tensordict import TensorDict
+
+    from topic_rl.continual.ces import ces_merge
+    from topic_rl.modules.policy import PerTaskWeights, policy_weight_names
+
+    strategy = _strategy("topic", tiny_suite, encoder, stage2_steps=10, weight_scope="head+last_block")
+    for session in _sessions(strategy, tiny_suite, demo_cache):
+        if session.index == 0:
+            start = {k: p.detach().clone() for k, p in strategy.policy.named_parameters()}
+            obs = session.partition.sample(8).tensordicts[0].clone()
+    block = [n for n in strategy.weight_names if ".encoder.layers." in n]
+    assert block
+    graph, base = strategy.graph, strategy.w_base.flatten_keys(".")
+    for node in graph.weights:  # every task trained its own copy of the last block
+        assert any(not torch.equal(node.flatten_keys(".")[n], base[n]) for n in block)
+    # the policy itself keeps R and W_base: task weights live in the graph
+    assert all(torch.equal(start[k], p) for k, p in strategy.policy.named_parameters())
+    hand = ces_merge(graph.weights[2], graph.weights[:2], graph.relations(2), strategy.w_base, 0.2, 0.8)
+    assert set(hand.flatten_keys(".").keys()) == set(strategy.weight_names)
+    assert all(torch.equal(strategy.current[k], hand[k]) for k in hand.keys(True, True))
+    # the merged block acts: swapping in the merged head alone gives other actions
+    out = strategy.eval_policy()(obs.clone())["action_chunk"]
+    head = set(policy_weight_names(strategy.policy, "head"))
+    head_only = TensorDict({n: v for n, v in strategy.current.flatten_keys(".").items() if n in head},
+                           []).unflatten_keys(".")
+    head_out = PerTaskWeights(strategy._task_policy(), strategy.policy, head_only)(obs.clone())["action_chunk"]
+    assert not torch.allclose(out, head_out)
+    again = _strategy("topic", tiny_suite, encoder, stage2_steps=10, weight_scope="head+last_block")
+    again.load_state_dict(strategy.state_dict())
+    assert torch.equal(again.eval_policy()(obs.clone())["action_chunk"], out)

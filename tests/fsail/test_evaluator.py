@@ -44,6 +44,19 @@ def test_scripted_replay_succeeds_and_idle_fails(demo_cache, tiny_suite):
     assert evaluator.run_episodes(idle, short, [10, 11, 12]).tolist() == [False, False, False]
 
 
+def test_evaluation_leaves_this_process_thread_count_alone(tiny_suite):
+    # torchrl's batched envs reset it on close; later training must run with the threads it was given
+    from dataclasses import replace
+
+    short = replace(tiny_suite.task("PushCube"), max_episode_steps=4)
+    idle = lambda td: td.set("action_chunk", torch.zeros(td.shape[0], 4, 7))  # noqa: E731
+    torch.set_num_threads(1)
+    for backend in ("serial", "parallel"):
+        evaluator = Evaluator(tiny_suite, EvalConfig(num_workers=2, progress=False, backend=backend))
+        evaluator.run_episodes(idle, short, [10, 11])
+        assert torch.get_num_threads() == 1, backend
+
+
 def test_evaluate_uses_disjoint_eval_seeds(tiny_suite):
     evaluator = Evaluator(tiny_suite, EvalConfig(episodes=1, repeats=2))
     task = tiny_suite.task("PushCube")

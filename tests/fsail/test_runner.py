@@ -2,6 +2,7 @@ import json
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from topic_rl.continual import make_strategy
 from topic_rl.continual.trainer import BCConfig
@@ -43,9 +44,8 @@ def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, d
     assert resumed["acc_per_repeat"] == full["acc_per_repeat"]
     a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)["strategy"]["policy"]
     b = torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=False)["strategy"]["policy"]
-    # the same weights up to float rounding (CPU kernels may round differently on reloaded
-    # tensors), not just the same successes
-    assert all(torch.allclose(a[k], b[k], atol=1e-4) for k in a if isinstance(a[k], torch.Tensor))
+    # the same weights, bit for bit, not just the same successes
+    assert all(torch.equal(a[k], b[k]) for k in a if isinstance(a[k], torch.Tensor))
 
     with pytest.raises(RunCheckpointError, match="another run configuration"):
         _run("replay", tiny_suite, demo_cache, encoder, tmp_path / "full")
@@ -76,3 +76,19 @@ def test_shot_seed_diagnostic_rolls_out_each_new_task_from_its_own_shots(tiny_su
     assert json.loads((tmp_path / "results.json").read_text())["shot_seed_success"] == rates
     # resuming a finished run keeps it
     assert _run("finetune", tiny_suite, demo_cache, encoder, tmp_path, shot_seed_episodes=1)["shot_seed_success"] == rates
+
+
+def test_stage_two_is_the_same_whether_the_shared_base_was_trained_or_loaded(tiny_suite, demo_cache, encoder,
+                                                                             tmp_path):
+    # the first run trains the shared base (drawing many batches), the second loads it
+    base = tmp_path / "base"
+    for name in ("trained", "loaded"):
+        _run("topic", tiny_suite, demo_cache, encoder, tmp_path / name, base_dir=base, stop_after=0,
+             stage2_steps=10)
+    a, b = (torch.load(tmp_path / n / "checkpoint.pt", weights_only=False)["strategy"]["graph"]
+            for n in ("trained", "loaded"))
+    assert a["names"] == b["names"] == ["PushCube", "PullCube"]
+    for wa, wb in zip(a["weights"], b["weights"]):
+        wa, wb = TensorDict(wa, []), TensorDict(wb, [])
+        assert all(torch.equal(wa[k], wb[k]) for k in wa.keys(True, True))
+    assert all(torch.equal(x, y) for x, y in zip(a["descriptors"], b["descriptors"]))

@@ -153,6 +153,16 @@ def test_normalization_fits_once_and_survives_state_dict(encoder):
     assert torch.allclose(a, b)
 
 
+def test_registered_name_table_does_not_depend_on_the_order_names_arrive_in(encoder):
+    # a run registers a set of a new task's entries, whose order changes with PYTHONHASHSEED
+    tokenizers = [StateDictTokenizer(8, max_entry_dim=10) for _ in range(2)]
+    tokenizers[0].register_names(ENTRIES, encoder)
+    tokenizers[1].register_names(ENTRIES[::-1], encoder)
+    a, b = tokenizers
+    assert a.names == b.names and list(a.names) == sorted(a.names)
+    assert torch.equal(a.name_table, b.name_table)
+
+
 def test_attention_pooling_head_weighs_tokens():
     from topic_rl.modules.heads import ChunkActionHead
 
@@ -205,3 +215,59 @@ def test_weights_of_and_load_weights_leave_buffers_alone():
     assert torch.equal(other.action_loc, stats)  # a merge of weights never rescales the statistics
     with pytest.raises(ValueError, match="do not fit"):
         load_weights(ChunkActionHead(8, horizon=2, action_dim=3, pool="attention"), w)
+
+
+def test_weight_scopes_nest_and_name_the_right_blocks(policy):
+    from topic_rl.modules.policy import policy_weight_names
+
+    head, block, every = (set(policy_weight_names(policy, s)) for s in ("head", "head+last_block", "all"))
+    assert head == {"module.4." + n for n, _ in policy_weights(policy).named_parameters()}
+    assert head < block < every == {n for n, _ in policy.named_parameters()}
+    extra = block - head
+    assert extra and all(".encoder.layers.1." in n or ".module.norm." in n for n in extra)  # depth 2: block 1
+    assert not any(".encoder.layers.0." in n for n in block)
+    with pytest.raises(ValueError, match="weight scope"):
+        policy_weight_names(policy, "everything")
+
+
+def test_assign_weights_copies_a_subset_and_refuses_what_does_not_fit(encoder):
+    from topic_rl.modules.policy import assign_weights, policy_weight_names, weights_of
+
+    torch.manual_seed(0)
+    policy = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2)
+    names = policy_weight_names(policy, "head+last_block")
+    before = weights_of(policy)
+    w = weights_of(policy, names)
+    assign_weights(policy, 0.5 * w)
+    after = dict(policy.named_parameters())
+    for name, value in before.flatten_keys(".").items():
+        expected = 0.5 * value if name in names else value
+        assert torch.equal(after[name], expected), name
+    with pytest.raises(ValueError, match="does not exist"):
+        assign_weights(policy, TensorDict({"nope": torch.zeros(1)}, []))
+    bad = w.clone()
+    bad["module", "4", "module", "mlp", "1", "bias"] = torch.zeros(3)
+    with pytest.raises(ValueError, match="is \\(256,\\)"):
+        assign_weights(policy, bad)
+
+
+def test_per_task_weights_run_each_sample_with_its_tasks_weights(encoder):
+    from topic_rl.modules.policy import PerTaskWeights, policy_weight_names, weights_of
+
+    torch.manual_seed(0)
+    policy = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2)
+    names = policy_weight_names(policy, "head+last_block")
+    own = weights_of(policy)
+    w0, w1 = weights_of(policy, names), weights_of(policy, names).apply(lambda x: x + 0.1 * torch.randn_like(x))
+    task_of = TensorDictModule(lambda i: (i > 0).long(), in_keys=["instruction"], out_keys=["task_index"])
+    tasked = TensorDictSequential(task_of, *policy.module)
+    batch = torch.cat([_batch(0, 3), _batch(1, 2)])
+    with pytest.raises(ValueError, match="task_module"):
+        PerTaskWeights(tasked, policy, [w0, w1])
+    out = PerTaskWeights(tasked, policy, [w0, w1], task_module=task_of)(batch.clone())
+    assert out["task_index"].tolist() == [0, 0, 0, 1, 1]
+    alone0 = PerTaskWeights(tasked, policy, w0)(batch[:3].clone())["action_chunk"]
+    alone1 = PerTaskWeights(tasked, policy, w1)(batch[3:].clone())["action_chunk"]
+    torch.testing.assert_close(out["action_chunk"], torch.cat([alone0, alone1]))
+    assert not torch.allclose(alone1, policy(batch[3:].clone())["action_chunk"])  # w1 acted, not the policy's own
+    assert all(torch.equal(p, own.flatten_keys(".")[n]) for n, p in policy.named_parameters())  # swapped back

@@ -21,16 +21,20 @@ instruction only (:class:`~topic_rl.modules.tsp.InstructionTaskLookup`).
 session it was learned: ``W_i`` for a base task, the merge ``W_hat_j`` (``topic``) or ``W_j``
 (``tsp``) for an incremental one. The instruction lookup that picks a task's prompts picks its
 head too, so with R frozen a seen task's policy never changes after its session.
+
+"Head" above is W of ``weight_scope`` (SPEC 3): ``"head"`` (default), ``"head+last_block"``
+(also the MVTE's last block) or ``"all"`` (every policy parameter; R is then empty). Every
+task's W is trained, stored and merged at that scope; the policy itself keeps R and
+``W_base``, and the weights are swapped in per task at evaluation
+(:class:`~topic_rl.modules.policy.PerTaskWeights`).
 """
 
 from __future__ import annotations
 
-import copy
 from dataclasses import replace
 
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from torch import nn
 
 from topic_rl.continual.base import Strategy
@@ -38,10 +42,10 @@ from topic_rl.continual.ces import TaskRelationGraph
 from topic_rl.continual.trainer import BCTrainer
 from topic_rl.data.buffers import SessionPartition
 from topic_rl.modules.policy import (
-    ACTION_KEY,
+    PerTaskWeights,
+    assign_weights,
     instructions_of,
-    load_weights,
-    policy_weights,
+    policy_weight_names,
     policy_width,
     weights_of,
 )
@@ -55,24 +59,6 @@ from topic_rl.modules.tsp import (
 TASK_KEY = "task_index"
 
 
-class PerTaskHead(nn.Module):
-    """One action head per task index: each sample goes through its own task's head."""
-
-    def __init__(self, heads: list[nn.Module]):
-        super().__init__()
-        self.heads = nn.ModuleList(heads)
-
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        out = None
-        for t in task.unique().tolist():
-            sel = task == t
-            chunk = self.heads[t](x[sel], mask[sel])
-            if out is None:
-                out = chunk.new_zeros(*task.shape, *chunk.shape[1:])
-            out[sel] = chunk
-        return out
-
-
 class TSP(Strategy):
     """Task-specific prompts without CES (see module docstring).
 
@@ -83,6 +69,8 @@ class TSP(Strategy):
         descriptor_samples: samples the node descriptor is averaged over.
         lambda1, lambda2, relation, temperature, ces_normalize: CES settings (``topic`` only).
         task_heads: keep one head per seen task instead of one shared head (module docstring).
+        weight_scope: which parameters are a task's W: ``"head"`` | ``"head+last_block"`` |
+            ``"all"`` (module docstring).
     """
 
     name = "tsp"
@@ -93,7 +81,7 @@ class TSP(Strategy):
                  stage2_steps: int | None = None, descriptor_samples: int = 512,
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
                  temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
-                 **kwargs):
+                 weight_scope: str = "head", **kwargs):
         super().__init__(policy, encoder, **kwargs)
         width = policy_width(policy)
         self.num_prompts, self.projection = num_prompts, projection
@@ -108,18 +96,24 @@ class TSP(Strategy):
         self.w_base: TensorDict | None = None
         self.current: TensorDict | None = None  # the head every seen task uses (session >= 1)
         self.task_heads = task_heads
-        self.slot_heads: list[TensorDict] = []  # per prompt slot: the head the task ended its session with
+        self.weight_scope = weight_scope
+        self.weight_names = policy_weight_names(policy, weight_scope)
+        self.slot_heads: list[TensorDict] = []  # per prompt slot: the W the task ended its session with
         self.sessions_done = 0
 
-    # ------------------------------------------------------------------ heads
-    def _head(self, weights: TensorDict | None = None, trainable: bool = False) -> TensorDictModule:
-        head = copy.deepcopy(policy_weights(self.policy))
-        if weights is not None:
-            load_weights(head.module, weights)
-        return head.requires_grad_(trainable)
+    # ------------------------------------------------------------------ weights
+    def _task_policy(self):
+        """The policy with TSP (its parameters shared with ``self.policy``)."""
+        return add_task_prompts(self.policy, self.lookup, self.prompts, self.fusion)
 
-    def _task_policy(self, head: nn.Module):
-        return add_task_prompts(self.policy, self.lookup, self.prompts, self.fusion, head=head)
+    def _weight_params(self) -> list[nn.Parameter]:
+        return [self.policy.get_parameter(n) for n in self.weight_names]
+
+    def policy_with(self, weights) -> PerTaskWeights:
+        """The TSP policy acting with ``weights``: one W for every task, or a list, one per
+        prompt slot."""
+        return PerTaskWeights(self._task_policy(), self.policy, weights, task_module=self.lookup,
+                              task_key=TASK_KEY).eval()
 
     def _new_task(self, task) -> int:
         slot = self.prompts.add_task()
@@ -133,20 +127,25 @@ class TSP(Strategy):
         out = torch.cat([module(td.clone(False))["features", "prompts"].flatten(-2) for td in batch.tensordicts])
         return out.mean(0)
 
-    def _train_task(self, task, source, cfg, init: TensorDict | None, train_fusion: bool, session: int) -> None:
-        """Train one task's prompts and head (R frozen), then add its node."""
+    def _train_task(self, task, source, cfg, init: TensorDict, train_fusion: bool, session: int) -> None:
+        """Train one task's prompts and W (R frozen) from ``init``, then add its node. The
+        policy's own W goes back to ``W_base`` afterwards."""
         slot = self._new_task(task)
-        head = self._head(init, trainable=True)
-        module = self._task_policy(head)
-        params = [self.prompts.task_parameters(slot), *head.parameters()]
+        assign_weights(self.policy, init)
+        weights = [p.requires_grad_(True) for p in self._weight_params()]
+        module = self._task_policy()
+        params = [self.prompts.task_parameters(slot), *weights]
         if train_fusion:
             params += list(self.fusion.parameters())
         trainer = BCTrainer(module, cfg, params=params, logger=self.logger,
                             log_prefix=f"session{session}/{task.name}/train", log_step_offset=self.trained_steps)
         trainer.fit(source)
         self.trained_steps += trainer.step
+        self._freeze_backbone()
         module.eval()
-        self.graph.add_node(task.name, self._descriptor(module, source), weights_of(head.module))
+        self.graph.add_node(task.name, self._descriptor(module, source),
+                            weights_of(self.policy, self.weight_names))
+        assign_weights(self.policy, self.w_base)
 
     # ------------------------------------------------------------------ session hooks
     def fit(self, session, checkpoint=None) -> dict:
@@ -161,7 +160,7 @@ class TSP(Strategy):
 
     def end_session(self, session) -> None:
         if session.index == 0:  # stage 2, on every base task
-            self.w_base = weights_of(policy_weights(self.policy).module)
+            self.w_base = weights_of(self.policy, self.weight_names)
             self._freeze_backbone()
             part = session.partition
             for task in session.new_tasks:
@@ -186,17 +185,9 @@ class TSP(Strategy):
             p.requires_grad_(False)
 
     def eval_policy(self) -> nn.Module:
-        if self.sessions_done <= 1 or self.task_heads:  # each seen task its own head
-            base = policy_weights(self.policy)
-            heads = []
-            for w in self.slot_heads:
-                h = copy.deepcopy(base.module)
-                load_weights(h, w)
-                heads.append(h)
-            head = TensorDictModule(PerTaskHead(heads), in_keys=[*base.in_keys, TASK_KEY], out_keys=[ACTION_KEY])
-        else:
-            head = self._head(self.current)
-        return self._task_policy(head).eval()
+        if self.sessions_done <= 1 or self.task_heads:  # each seen task its own W
+            return self.policy_with(self.slot_heads)
+        return self.policy_with(self.current)
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
@@ -232,7 +223,8 @@ class TSP(Strategy):
 
     def describe(self) -> dict:
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
-               "stage2_steps": self.stage2_cfg.steps, "task_heads": self.task_heads}
+               "stage2_steps": self.stage2_cfg.steps, "task_heads": self.task_heads,
+               "weight_scope": self.weight_scope}
         if self.use_ces:
             out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation,
                        ces_normalize=self.ces_normalize)
@@ -246,4 +238,4 @@ class TOPIC(TSP):
     use_ces = True
 
 
-__all__ = ["TOPIC", "TSP", "PerTaskHead"]
+__all__ = ["TOPIC", "TSP"]

@@ -109,12 +109,21 @@ class TaskReplayBuffer(TensorDictReplayBuffer):
 class SessionPartition:
     """The demos of one FSAIL session: one :class:`TaskReplayBuffer` per task."""
 
-    def __init__(self, session: int, tasks: dict[str, TaskReplayBuffer]):
+    def __init__(self, session: int, tasks: dict[str, TaskReplayBuffer],
+                 generator: torch.Generator | None = None):
         if not tasks:
             raise ValueError(f"session {session}: a partition needs at least one task")
         self.session = session
         self._tasks: dict[str, TaskReplayBuffer] | None = dict(tasks)
         self.task_names = tuple(tasks)
+        self.generator = generator  # the one its task buffers draw from, if it was given it
+
+    def reseed(self, generator: torch.Generator) -> None:
+        """Draw the next batches as ``generator`` would (its state is copied in)."""
+        if self.generator is None:
+            raise ValueError(f"session {self.session}'s partition was built without a generator "
+                             "(SessionReplayBuffers.add_session gives it one)")
+        self.generator.set_state(generator.get_state())
 
     @property
     def locked(self) -> bool:
@@ -189,13 +198,13 @@ class SessionReplayBuffers:
         missing = sorted(set(demos) - set(instructions))
         if missing:
             raise KeyError(f"session {session}: no instruction index for task(s) {missing}")
+        generator = generator or self._generator
         tasks = {
             name: TaskReplayBuffer(td, horizon=self.horizon, instruction=instructions[name],
-                                   action_dim=self.action_dim, name=name,
-                                   generator=generator or self._generator)
+                                   action_dim=self.action_dim, name=name, generator=generator)
             for name, td in demos.items()
         }
-        part = SessionPartition(session, tasks)
+        part = SessionPartition(session, tasks, generator)
         self._partitions[session] = part
         return part
 

@@ -133,6 +133,10 @@ class Evaluator:
             raise ValueError(f"EvalConfig.backend must be 'parallel' or 'serial', got {self.cfg.backend!r}")
         serial = workers == 1 or self.cfg.backend == "serial"
         tic = time.perf_counter()
+        # torchrl's batched envs (and the in-process worker envs) reset this process's torch
+        # thread count; training after an evaluation must run as configured: with more
+        # threads, CPU backward passes are no longer bit-reproducible run to run
+        threads = torch.get_num_threads()
         env = SerialEnv(workers, fns) if serial else ParallelEnv(workers, fns, mp_start_method="spawn")
         self.steps = 0  # env steps taken (all workers), for throughput figures
         results = torch.zeros(len(seeds), dtype=torch.bool)
@@ -170,6 +174,7 @@ class Evaluator:
         finally:
             bar.close()
             env.close()
+            torch.set_num_threads(threads)
         return results
 
     def record_video(self, policy, task: TaskSpec, seed: int, path) -> bool:

@@ -105,6 +105,9 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
             if base is not None:
                 atomic_save(strategy.policy.state_dict(), base / "policy.pt")
             ckpt.unlink(missing_ok=True)
+        # what end_session draws must not depend on whether fit trained or loaded the base
+        torch.manual_seed(stream.seed * 1000 + t + 500_000)
+        stream.reseed(session, salt=29)
         strategy.end_session(session)
         train_s = time.time() - tic
 

@@ -171,6 +171,10 @@ class FSAILStream:
             seen = tuple(self.buffers.partition(s) for s in self.buffers.sessions)
         return Session(index, tuple(tasks), self.tasks_seen(index), part, self.memory, seen)
 
+    def reseed(self, session: Session, salt: int) -> None:
+        """Restart ``session``'s batch draws from a generator fixed by (seed, session, salt)."""
+        session.partition.reseed(_generator(self.seed, session.index, salt))
+
     def __iter__(self) -> Iterator[Session]:
         return (self.session(t) for t in range(self.num_sessions))
 

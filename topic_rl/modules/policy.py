@@ -7,6 +7,9 @@
 The parameters split cleanly (SPEC: backbone R and policy weights W): :func:`backbone`
 holds the tokenizers, the language projection and the MVTE; :func:`policy_weights` is the
 action head. Continual-learning strategies freeze R and copy, train and merge W.
+:func:`policy_weight_names` widens W by a scope (``"head"`` | ``"head+last_block"`` |
+``"all"``); :func:`weights_of` / :func:`assign_weights` copy such a set out and back, and
+:class:`PerTaskWeights` runs each sample with its own task's W.
 
 Example:
     >>> from topic_rl.modules.policy import make_policy  # doctest: +SKIP
@@ -19,8 +22,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 
-from tensordict import TensorDict
-from tensordict.nn import TensorDictModule, TensorDictSequential
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
 from topic_rl.modules.heads import ChunkActionHead
@@ -105,6 +109,32 @@ def policy_weights(policy: TensorDictSequential) -> nn.Module:
     return policy.module[-1]
 
 
+WEIGHT_SCOPES = ("head", "head+last_block", "all")
+
+
+def policy_weight_names(policy: TensorDictSequential, scope: str = "head") -> list[str]:
+    """Names (as in ``policy.named_parameters()``) of the policy weights W of ``scope``.
+
+    ``"head"``: the action head (the default, SPEC 3); ``"head+last_block"``: also the MVTE's
+    last transformer block and its output norm; ``"all"``: every parameter of the policy
+    (the text encoder is never one: it lives outside the policy).
+    """
+    if scope not in WEIGHT_SCOPES:
+        raise ValueError(f"weight scope must be one of {WEIGHT_SCOPES}, got {scope!r}")
+    names = [n for n, _ in policy.named_parameters()]
+    if scope == "all":
+        return names
+    head = f"module.{len(policy.module) - 1}."
+    chosen = {n for n in names if n.startswith(head)}
+    if scope == "head+last_block":
+        for i, module in enumerate(policy.module):
+            if isinstance(module.module, MultiViewTransformer):
+                last = len(module.module.encoder.layers) - 1
+                block = (f"module.{i}.module.encoder.layers.{last}.", f"module.{i}.module.norm.")
+                chosen |= {n for n in names if n.startswith(block)}
+    return [n for n in names if n in chosen]
+
+
 def action_head(policy: nn.Module) -> ChunkActionHead:
     """The first :class:`ChunkActionHead` in ``policy`` (every head of a policy shares its
     action normalisation: later heads are copies of the base one)."""
@@ -114,9 +144,81 @@ def action_head(policy: nn.Module) -> ChunkActionHead:
     raise ValueError("this policy has no ChunkActionHead")
 
 
-def weights_of(module: nn.Module) -> TensorDict:
-    """A detached copy of ``module``'s parameters (not its buffers) as a TensorDict."""
-    return TensorDict({k: p.detach().clone() for k, p in module.named_parameters()}, []).unflatten_keys(".")
+def weights_of(module: nn.Module, names: Iterable[str] | None = None) -> TensorDict:
+    """A detached copy of ``module``'s parameters (not its buffers) as a TensorDict, nested
+    like the module; ``names`` (from :func:`policy_weight_names`) keeps only those."""
+    params = dict(module.named_parameters())
+    if names is not None:
+        params = {n: params[n] for n in names}
+    return TensorDict({k: p.detach().clone() for k, p in params.items()}, []).unflatten_keys(".")
+
+
+@torch.no_grad()
+def assign_weights(module: nn.Module, weights: TensorDictBase) -> None:
+    """Copy ``weights`` (from :func:`weights_of` of ``module``, any subset) into ``module``'s
+    parameters in place; the others are left as they are."""
+    params = dict(module.named_parameters())
+    for name, value in weights.flatten_keys(".").items():
+        if name not in params or params[name].shape != value.shape:
+            raise ValueError(f"weights do not fit {type(module).__name__}: parameter {name!r} "
+                             + ("does not exist" if name not in params else
+                                f"is {tuple(params[name].shape)}, the weights {tuple(value.shape)}"))
+        params[name].copy_(value)
+
+
+class PerTaskWeights(TensorDictModuleBase):
+    """``policy`` run with the weights W of each sample's task (one forward per task).
+
+    Args:
+        policy: the policy to run (e.g. a TSP policy from
+            :func:`~topic_rl.modules.tsp.add_task_prompts`).
+        root: the module ``weights`` are rooted at (from :func:`weights_of`); it shares its
+            parameters with ``policy``.
+        weights: one TensorDict per task index (a subset of ``root``'s parameters), or a
+            single one every task uses.
+        task_module: writes ``task_key`` from the batch (e.g. TSP's instruction lookup);
+            needed with per-task weights.
+
+    The weights are swapped in for the call only (``TensorDict.to_module``): ``root`` keeps
+    its own parameters.
+    """
+
+    def __init__(self, policy: TensorDictSequential, root: nn.Module,
+                 weights: Sequence[TensorDictBase] | TensorDictBase,
+                 task_module: TensorDictModuleBase | None = None, task_key="task_index",
+                 action_key=ACTION_KEY):
+        super().__init__()
+        self.policy, self.root, self.task_module = policy, root, task_module
+        self.shared = isinstance(weights, TensorDictBase)
+        if not self.shared and task_module is None:
+            raise ValueError("per-task weights need a task_module that writes the task index")
+        self.weights = weights if self.shared else list(weights)
+        self.task_key, self.action_key = task_key, action_key
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = [action_key, task_key]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if self.shared:
+            with self.weights.to_module(self.root):
+                out = self.policy(td.clone(False))
+            return td.update(out.select(*self.out_keys))
+        task = self.task_module(td.clone(False)).get(self.task_key)
+        tasks = task.unique().tolist()
+        if len(tasks) == 1:  # the usual case: an evaluation batch is one task's envs
+            with self.weights[tasks[0]].to_module(self.root):
+                out = self.policy(td.clone(False))
+            return td.update(out.select(*self.out_keys))
+        action = None
+        for t in tasks:
+            sel = task == t
+            with self.weights[t].to_module(self.root):
+                chunk = self.policy(td[sel].clone(False)).get(self.action_key)
+            if action is None:
+                action = chunk.new_zeros(*task.shape, *chunk.shape[task.dim():])
+            action[sel] = chunk
+        td.set(self.task_key, task)
+        td.set(self.action_key, action)
+        return td
 
 
 def load_weights(module: nn.Module, weights: TensorDict) -> None:

@@ -67,8 +67,8 @@ class StateDictTokenizer(nn.Module):
 
     def register_names(self, keys: Iterable[tuple[str, ...] | str], encoder) -> None:
         """Embed entry names once (frozen); call for every new task's entries before use."""
-        new = [entry_name(k) for k in keys]
-        new = [n for n in dict.fromkeys(new) if n not in self.names]
+        # sorted: the table's row order must not depend on the caller's (or a set's) order
+        new = sorted({entry_name(k) for k in keys} - set(self.names))
         if not new:
             return
         emb = encoder.encode_sentences(new).to(self.name_table)

@@ -11,3 +11,4 @@ options:
   temperature: 0.1       # softmax relation only
   ces_normalize: false   # true: divide the merge by its coefficient sum (ours; the paper's is unnormalised)
   task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
+  weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)

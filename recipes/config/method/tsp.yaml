@@ -6,3 +6,4 @@ options:
   stage2_steps: null     # BC steps per base task in stage 2 (null: session.steps)
   descriptor_samples: 512
   task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
+  weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)

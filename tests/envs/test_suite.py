@@ -7,7 +7,7 @@ from topic_rl.envs.suite import SuiteError, load_suite
 REPO = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.parametrize("name", ["mini", "fsail15"])
+@pytest.mark.parametrize("name", ["mini", "mini_near", "fsail15"])
 def test_shipped_suites_load(name):
     suite = load_suite(REPO / "envs" / f"{name}.yaml")
     assert suite.base_tasks and suite.incremental_tasks
@@ -18,6 +18,14 @@ def test_shipped_suites_load(name):
         assert suite.task_of_instruction(task.paraphrase_ids[-1]) is task
     if name == "fsail15":
         assert (len(suite.base_tasks), len(suite.incremental_tasks)) == (10, 5)
+
+
+def test_mini_near_shares_fsail15s_demos():
+    from topic_rl.data.generate import demo_key
+
+    near, full = (load_suite(REPO / "envs" / f"{n}.yaml") for n in ("mini_near", "fsail15"))
+    for task in near.tasks:  # same task and demo settings: the same cache entries
+        assert demo_key(task) == demo_key(full.task(task.name)), task.name
 
 
 def _write(tmp_path, text):

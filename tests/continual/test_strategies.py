@@ -131,7 +131,7 @@ def test_topic_task_heads_keep_each_tasks_policy_after_its_session(tiny_suite, d
             after_base = strategy.eval_policy()(base_obs.clone())["action_chunk"]
         else:
             new_obs = session.partition.sample(8).tensordicts[0].clone()
-    assert len(strategy.slot_heads) == len(strategy.graph) == 3
+    assert len(strategy.slot_weights) == len(strategy.graph) == 3
     policy = strategy.eval_policy()
     # a base task still acts with its own stage-2 head: its actions did not change in session 1
     assert torch.equal(policy(base_obs.clone())["action_chunk"], after_base)

@@ -98,7 +98,7 @@ class TSP(Strategy):
         self.task_heads = task_heads
         self.weight_scope = weight_scope
         self.weight_names = policy_weight_names(policy, weight_scope)
-        self.slot_heads: list[TensorDict] = []  # per prompt slot: the W the task ended its session with
+        self.slot_weights: list[TensorDict] = []  # per prompt slot: the W the task ended its session with
         self.sessions_done = 0
 
     # ------------------------------------------------------------------ weights
@@ -168,15 +168,15 @@ class TSP(Strategy):
                 self._train_task(task, view, self.stage2_cfg, self.w_base, self.projection != "avg", 0)
             self.fusion.requires_grad_(False)
             self.current = self.w_base.clone()
-            self.slot_heads = [w.clone() for w in self.graph.weights]
+            self.slot_weights = [w.clone() for w in self.graph.weights]
         else:
-            for j in range(len(self.slot_heads), len(self.graph)):  # this session's nodes, in order
+            for j in range(len(self.slot_weights), len(self.graph)):  # this session's nodes, in order
                 if self.use_ces:
                     self.current = self.graph.merged_weights(j, self.w_base, self.lambda1, self.lambda2,
                                                              self.ces_normalize)
                 else:
                     self.current = self.graph.weights[j].clone()
-                self.slot_heads.append(self.current.clone())
+                self.slot_weights.append(self.current.clone())
         self.sessions_done = session.index + 1
         self.policy.eval()
 
@@ -186,7 +186,7 @@ class TSP(Strategy):
 
     def eval_policy(self) -> nn.Module:
         if self.sessions_done <= 1 or self.task_heads:  # each seen task its own W
-            return self.policy_with(self.slot_heads)
+            return self.policy_with(self.slot_weights)
         return self.policy_with(self.current)
 
     # ------------------------------------------------------------------ state
@@ -196,7 +196,7 @@ class TSP(Strategy):
                 "graph": self.graph.state_dict(), "slots": dict(self.slots),
                 "w_base": None if self.w_base is None else self.w_base.to_dict(),
                 "current": None if self.current is None else self.current.to_dict(),
-                "slot_heads": [w.to_dict() for w in self.slot_heads],
+                "slot_weights": [w.to_dict() for w in self.slot_weights],
                 "sessions_done": self.sessions_done}
 
     def load_state_dict(self, state: dict) -> None:
@@ -208,7 +208,7 @@ class TSP(Strategy):
         self.slots = dict(state["slots"])
         self.w_base = None if state["w_base"] is None else TensorDict(state["w_base"], [])
         self.current = None if state["current"] is None else TensorDict(state["current"], [])
-        self.slot_heads = [TensorDict(w, []) for w in state["slot_heads"]]
+        self.slot_weights = [TensorDict(w, []) for w in state["slot_weights"]]
         self.sessions_done = int(state["sessions_done"])
         if self.sessions_done:
             self._freeze_backbone()

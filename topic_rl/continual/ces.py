@@ -3,8 +3,9 @@
 Each task is a node: its descriptor (the mean MVTE prompt output ``P_hat`` over its demo
 samples, flattened ``n x C``) and its own trained policy weights ``W_i`` (a TensorDict of
 the parameters of the strategy's weight scope, the action head's by default). The relation
-``s_ij`` between nodes is the cosine similarity of their descriptors (``relation="similarity"``, the default; ``"distance"`` is 1 - cosine;
-``"softmax"`` is a softmax over the earlier nodes of cosine / ``temperature``). A new task
+``s_ij`` between nodes is the cosine similarity of their descriptors
+(``relation="similarity"``, the default; ``"distance"`` is 1 - cosine; ``"softmax"`` is a
+softmax over the earlier nodes of cosine / ``temperature``). A new task
 ``j`` gets the merged weights
 
     W_hat_j = lambda1 * ( (1 / (j - 1)) * sum_{i<j} s_ij W_i + W_j ) + lambda2 * W_base

@@ -222,12 +222,12 @@ class PerTaskWeights(TensorDictModuleBase):
 
 
 def load_weights(module: nn.Module, weights: TensorDict) -> None:
-    """Copy ``weights`` (from :func:`weights_of` of a like module) into ``module`` in place."""
-    missing, unexpected = module.load_state_dict(dict(weights.flatten_keys(".").items()), strict=False)
-    buffers = {k for k, _ in module.named_buffers()}
-    if unexpected or set(missing) - buffers:
-        raise ValueError(f"weights do not fit {type(module).__name__}: missing "
-                         f"{sorted(set(missing) - buffers)}, unexpected {sorted(unexpected)}")
+    """Copy ``weights`` (from :func:`weights_of` of a like module: every parameter) into
+    ``module`` in place; :func:`assign_weights` takes a subset."""
+    missing = sorted({n for n, _ in module.named_parameters()} - set(weights.flatten_keys(".").keys()))
+    if missing:
+        raise ValueError(f"weights do not fit {type(module).__name__}: missing {missing}")
+    assign_weights(module, weights)
 
 
 def instructions_of(policy: TensorDictSequential) -> tuple[str, ...]:

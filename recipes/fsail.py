@@ -40,7 +40,8 @@ def run(cfg: DictConfig) -> float:
 
     torch.set_num_threads(1)
     out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    suite = make_suite(cfg.suite, cfg.get("base_tasks"))
+    full_suite = make_suite(cfg.suite)
+    suite = full_suite.with_base_tasks(cfg.base_tasks) if cfg.get("base_tasks") else full_suite
     encoder = FrozenTextEncoder()
     policy = make_cfg_policy(cfg, suite, encoder)
     logger = make_logger(cfg, out, f"{cfg.method.name}-{suite.name}-{cfg.shots}shot-seed{cfg.seed}")
@@ -51,7 +52,7 @@ def run(cfg: DictConfig) -> float:
                          memory_per_task=strategy.memory_per_task, access=strategy.access)
     evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval, resolve=True)))
     suite_text = Path(suite.path).read_text()
-    extra = [cfg.base_tasks] if cfg.get("base_tasks") else []
+    extra = [] if suite is full_suite else [cfg.base_tasks]
     base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)
     base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
     identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes")])

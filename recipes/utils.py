@@ -10,15 +10,14 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 
 
-def make_suite(name: str, base_tasks: int | None = None):
-    """``envs/<name>.yaml`` or a path; ``base_tasks`` keeps only the first k base tasks."""
+def make_suite(name: str):
+    """``envs/<name>.yaml`` or a path."""
     from topic_rl.envs import load_suite
 
     path = Path(name)
     if not path.suffix:
         path = REPO / "envs" / f"{name}.yaml"
-    suite = load_suite(path)
-    return suite.with_base_tasks(base_tasks) if base_tasks else suite
+    return load_suite(path)
 
 
 def make_cfg_policy(cfg, suite, encoder, state_entries=()):

@@ -28,6 +28,17 @@ def test_mini_near_shares_fsail15s_demos():
         assert demo_key(task) == demo_key(full.task(task.name)), task.name
 
 
+def test_with_base_tasks_keeps_the_first_k():
+    suite = load_suite(REPO / "envs" / "mini_near.yaml")
+    two = suite.with_base_tasks(2)
+    assert [t.name for t in two.base_tasks] == [t.name for t in suite.base_tasks[:2]]
+    assert two.incremental_tasks == suite.incremental_tasks and two.name == "mini_near-base2"
+    assert two.instructions == suite.instructions  # indices line up with the full suite
+    assert suite.with_base_tasks(len(suite.base_tasks)) is suite  # all of them: the suite itself
+    with pytest.raises(ValueError, match="base_tasks=0"):
+        suite.with_base_tasks(0)
+
+
 def _write(tmp_path, text):
     path = tmp_path / "bad.yaml"
     path.write_text(text)

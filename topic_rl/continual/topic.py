@@ -27,6 +27,11 @@ head too, so with R frozen a seen task's policy never changes after its session.
 task's W is trained, stored and merged at that scope; the policy itself keeps R and
 ``W_base``, and the weights are swapped in per task at evaluation
 (:class:`~topic_rl.modules.policy.PerTaskWeights`).
+
+``new_task_init="graph"`` (ours, not the paper's) uses the relation graph before a new task is
+trained rather than after: the task's descriptor, taken with its still untrained prompts,
+picks its initial W as the softmax(cosine / temperature) mix of the graph's nodes' W (the
+weights of the tasks it looks most like), instead of the current shared head.
 """
 
 from __future__ import annotations
@@ -69,6 +74,8 @@ class TSP(Strategy):
         descriptor_samples: samples the node descriptor is averaged over.
         lambda1, lambda2, relation, temperature, ces_normalize: CES settings (``topic`` only).
         task_heads: keep one head per seen task instead of one shared head (module docstring).
+        new_task_init: a new task's W starts from ``"current"`` (the shared head) or
+            ``"graph"`` (its nearest nodes' W, module docstring).
         weight_scope: which parameters are a task's W: ``"head"`` | ``"head+last_block"`` |
             ``"all"`` (module docstring).
     """
@@ -81,7 +88,7 @@ class TSP(Strategy):
                  stage2_steps: int | None = None, descriptor_samples: int = 512,
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
                  temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
-                 weight_scope: str = "head", **kwargs):
+                 weight_scope: str = "head", new_task_init: str = "current", **kwargs):
         super().__init__(policy, encoder, **kwargs)
         width = policy_width(policy)
         self.num_prompts, self.projection = num_prompts, projection
@@ -98,6 +105,10 @@ class TSP(Strategy):
         self.task_heads = task_heads
         self.weight_scope = weight_scope
         self.weight_names = policy_weight_names(policy, weight_scope)
+        if new_task_init not in ("current", "graph"):
+            raise ValueError(f"new_task_init must be 'current' or 'graph', got {new_task_init!r}")
+        self.new_task_init = new_task_init
+        self.init_mix: dict[str, dict[str, float]] = {}  # new task -> node -> share of its initial W
         self.slot_weights: list[TensorDict] = []  # per prompt slot: the W the task ended its session with
         self.sessions_done = 0
 
@@ -127,10 +138,18 @@ class TSP(Strategy):
         out = torch.cat([module(td.clone(False))["features", "prompts"].flatten(-2) for td in batch.tensordicts])
         return out.mean(0)
 
-    def _train_task(self, task, source, cfg, init: TensorDict, train_fusion: bool, session: int) -> None:
-        """Train one task's prompts and W (R frozen) from ``init``, then add its node. The
-        policy's own W goes back to ``W_base`` afterwards."""
-        slot = self._new_task(task)
+    def _graph_init(self, task, source) -> TensorDict:
+        """A new task's initial W from the graph: its descriptor under its untrained prompts
+        and the current head, then the nodes' W mixed by softmax(cosine / temperature)."""
+        assign_weights(self.policy, self.current)
+        init, mix = self.graph.nearest_weights(self._descriptor(self._task_policy().eval(), source))
+        self.init_mix[task.name] = {name: round(float(m), 6) for name, m in zip(self.graph.names, mix)}
+        assign_weights(self.policy, self.w_base)
+        return init
+
+    def _train_task(self, task, slot, source, cfg, init: TensorDict, train_fusion: bool, session: int) -> None:
+        """Train one task's prompts (slot ``slot``) and W (R frozen) from ``init``, then add its
+        node. The policy's own W goes back to ``W_base`` afterwards."""
         assign_weights(self.policy, init)
         weights = [p.requires_grad_(True) for p in self._weight_params()]
         module = self._task_policy()
@@ -155,7 +174,9 @@ class TSP(Strategy):
         part = session.partition
         for task in session.new_tasks:  # stage 3, each new task on its own shots
             view = SessionPartition(session.index, {task.name: part.task_buffer(task.name)})
-            self._train_task(task, view, self.session_cfg, self.current, False, session.index)
+            slot = self._new_task(task)
+            init = self._graph_init(task, view) if self.new_task_init == "graph" else self.current
+            self._train_task(task, slot, view, self.session_cfg, init, False, session.index)
         return {}
 
     def end_session(self, session) -> None:
@@ -165,7 +186,8 @@ class TSP(Strategy):
             part = session.partition
             for task in session.new_tasks:
                 view = SessionPartition(0, {task.name: part.task_buffer(task.name)})
-                self._train_task(task, view, self.stage2_cfg, self.w_base, self.projection != "avg", 0)
+                self._train_task(task, self._new_task(task), view, self.stage2_cfg, self.w_base,
+                                 self.projection != "avg", 0)
             self.fusion.requires_grad_(False)
             self.current = self.w_base.clone()
             self.slot_weights = [w.clone() for w in self.graph.weights]
@@ -196,7 +218,7 @@ class TSP(Strategy):
                 "graph": self.graph.state_dict(), "slots": dict(self.slots),
                 "w_base": None if self.w_base is None else self.w_base.to_dict(),
                 "current": None if self.current is None else self.current.to_dict(),
-                "slot_weights": [w.to_dict() for w in self.slot_weights],
+                "slot_weights": [w.to_dict() for w in self.slot_weights], "init_mix": dict(self.init_mix),
                 "sessions_done": self.sessions_done}
 
     def load_state_dict(self, state: dict) -> None:
@@ -209,6 +231,7 @@ class TSP(Strategy):
         self.w_base = None if state["w_base"] is None else TensorDict(state["w_base"], [])
         self.current = None if state["current"] is None else TensorDict(state["current"], [])
         self.slot_weights = [TensorDict(w, []) for w in state["slot_weights"]]
+        self.init_mix = dict(state["init_mix"])
         self.sessions_done = int(state["sessions_done"])
         if self.sessions_done:
             self._freeze_backbone()
@@ -218,13 +241,16 @@ class TSP(Strategy):
         """The task relation graph: node names and their prompt-descriptor cosine similarities."""
         if not len(self.graph):
             return {}
-        return {"graph_nodes": list(self.graph.names),
-                "prompt_similarity": self.graph.similarity_matrix().tolist()}
+        out = {"graph_nodes": list(self.graph.names),
+               "prompt_similarity": self.graph.similarity_matrix().tolist()}
+        if self.init_mix:
+            out["init_mix"] = dict(self.init_mix)
+        return out
 
     def describe(self) -> dict:
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
                "stage2_steps": self.stage2_cfg.steps, "task_heads": self.task_heads,
-               "weight_scope": self.weight_scope}
+               "weight_scope": self.weight_scope, "new_task_init": self.new_task_init}
         if self.use_ces:
             out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation,
                        ces_normalize=self.ces_normalize)

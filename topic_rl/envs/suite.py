@@ -125,11 +125,15 @@ class Suite:
     def with_base_tasks(self, count: int) -> Suite:
         """The same suite with only its first ``count`` base tasks (the base-task ablation).
 
-        Instruction indices are unchanged, so demos, policies and tables still line up.
+        Instruction indices are unchanged, so demos, policies and tables still line up. Every
+        base task (``count == len(base_tasks)``) is the suite itself, so it shares its base
+        session with runs that do not set the ablation.
         """
         base = self.base_tasks
         if not 0 < count <= len(base):
             raise ValueError(f"{self.path}: base_tasks={count} must be in [1, {len(base)}]")
+        if count == len(base):
+            return self
         keep = {t.name for t in base[:count]}
         tasks = tuple(t for t in self.tasks if t.split != "base" or t.name in keep)
         return replace(self, tasks=tasks, name=f"{self.name}-base{count}")

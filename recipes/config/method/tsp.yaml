@@ -7,3 +7,4 @@ options:
   descriptor_samples: 512
   task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
   weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)
+  new_task_init: current # a new task's W starts from: current (the shared head) | graph (its nearest nodes' W; ours)

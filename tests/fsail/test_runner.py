@@ -51,6 +51,37 @@ def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, d
         _run("replay", tiny_suite, demo_cache, encoder, tmp_path / "full")
 
 
+def test_replay_resumes_after_a_kill_past_the_first_incremental_session(tiny_suite_path, demo_cache, encoder, tmp_path):
+    from topic_rl.data.generate import demo_key
+    from topic_rl.envs import load_suite
+
+    # the tiny suite with PullCube made a session of its own: three sessions, the same demos
+    path = tmp_path / "three.yaml"
+    text = tiny_suite_path.read_text()
+    path.write_text(text.replace("PullCube-v1\n    split: base", "PullCube-v1\n    split: incremental"))
+    suite, tiny = load_suite(path), load_suite(tiny_suite_path)
+    assert [t.name for t in suite.incremental_tasks] == ["PullCube", "PickCube"]
+    assert all(demo_key(t) == demo_key(tiny.task(t.name)) for t in suite.tasks)
+
+    full = _run("replay", suite, demo_cache, encoder, tmp_path / "full")
+    _run("replay", suite, demo_cache, encoder, tmp_path / "killed", stop_after=1)
+    # the checkpoint of session 1 holds session 0's memory; session 2 adds PullCube's share
+    resumed = _run("replay", suite, demo_cache, encoder, tmp_path / "killed")
+    assert resumed["complete"] and resumed["acc_per_repeat"] == full["acc_per_repeat"]
+    assert resumed["replay_memory"]["episodes"] == {"PushCube": 2, "PullCube": 1}
+    a, b = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False)["strategy"]["policy"]
+            for d in ("full", "killed"))
+    assert all(torch.equal(a[k], b[k]) for k in a if isinstance(a[k], torch.Tensor))
+
+    ckpt = tmp_path / "killed" / "checkpoint.pt"  # a memory that no longer matches is refused
+    state = torch.load(ckpt, weights_only=False)
+    state["completed"] = 1
+    state["stream"]["memory"]["kept"]["PushCube"]["episodes"] = [99]
+    torch.save(state, ckpt)
+    with pytest.raises(RunCheckpointError, match="replay memory rebuilt on resume differs"):
+        _run("replay", suite, demo_cache, encoder, tmp_path / "killed")
+
+
 @pytest.mark.parametrize("method", ["replay", "ewc", "sprompts", "tsp", "topic", "joint"])
 def test_every_method_runs_and_shares_the_base_session(method, tiny_suite, demo_cache, encoder, tmp_path_factory):
     base = tmp_path_factory.getbasetemp() / "shared_base"

@@ -91,7 +91,7 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         torch.manual_seed(stream.seed * 1000 + t)  # each session's randomness fixed by (seed, t)
         session = stream.session(t)
         if start and t == start and stream.memory is not None:
-            _check_memory(stream, state, ckpt_path)
+            _check_memory(stream, state, ckpt_path, start)
         tic = time.time()
         strategy.begin_session(session)
         base = Path(base_dir) if base_dir is not None and t == 0 else None
@@ -136,9 +136,16 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
     return result
 
 
-def _check_memory(stream, state, path) -> None:
-    saved = (state.get("stream") or {}).get("memory") or {}
-    if saved and saved.get("kept") != stream.memory.kept:
+def _check_memory(stream, state, path, start: int) -> None:
+    """The memory rebuilt on resume must hold what the run had kept when it checkpointed.
+
+    The checkpoint of session ``start - 1`` was written while that session was open, so its
+    memory held the sessions before it; opening ``start`` has since added that session's own
+    share, which the comparison leaves out.
+    """
+    saved = state["stream"]["memory"]["kept"]
+    rebuilt = {name: kept for name, kept in stream.memory.kept.items() if kept["session"] < start - 1}
+    if saved != rebuilt:
         raise RunCheckpointError(f"{path}: the replay memory rebuilt on resume differs from the "
                                  "one the run kept (demo cache changed?); start the run over")
 

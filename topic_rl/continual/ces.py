@@ -115,7 +115,8 @@ class TaskRelationGraph:
         weights of the tasks a descriptor is nearest to (ours: a new task's initial W)."""
         if not len(self):
             raise ValueError("the relation graph has no node to take weights from")
-        mix = torch.softmax(self.similarity_to(descriptor) / (temperature or self.temperature), -1)
+        temperature = self.temperature if temperature is None else temperature
+        mix = torch.softmax(self.similarity_to(descriptor) / temperature, -1)
         return sum(float(m) * w for m, w in zip(mix, self.weights)), mix
 
     def merged_weights(self, j: int, base: TensorDictBase, lambda1: float = 0.2,

@@ -83,3 +83,5 @@ def test_nearest_weights_mix_the_most_similar_nodes():
     assert torch.allclose(init[key], hand[0] * _w(0)[key] + hand[1] * _w(1)[key])
     _, flat = graph.nearest_weights(probe, temperature=100.0)  # a high temperature: the mean
     assert torch.allclose(flat, torch.full((2,), 0.5), atol=0.01)
+    with pytest.raises(ValueError, match="temperature must be positive"):
+        graph.nearest_weights(probe, temperature=0.0)

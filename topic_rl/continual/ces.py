@@ -116,6 +116,8 @@ class TaskRelationGraph:
         if not len(self):
             raise ValueError("the relation graph has no node to take weights from")
         temperature = self.temperature if temperature is None else temperature
+        if temperature <= 0:
+            raise ValueError(f"temperature must be positive, got {temperature}")
         mix = torch.softmax(self.similarity_to(descriptor) / temperature, -1)
         return sum(float(m) * w for m, w in zip(mix, self.weights)), mix
 

@@ -52,6 +52,18 @@ def test_tables_and_files(tmp_path):
         load_results(tmp_path)
 
 
+def test_command_line_writes_the_report_and_names_an_empty_folder(tmp_path, capsys):
+    from topic_rl.fsail.report import main
+
+    with pytest.raises(FileNotFoundError, match="no complete results.json"):
+        main([str(tmp_path)])
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "results.json").write_text(json.dumps(_result("finetune", 0, [[0.8, 0.6, None], [0.2, 0.0, 0.4]])))
+    main([str(tmp_path)])
+    assert "| finetune |" in (tmp_path / "report" / "sessions_toy_1shot.md").read_text()
+    assert str(tmp_path / "report" / "report.md") in capsys.readouterr().out
+
+
 def test_ablation_table_groups_by_method_and_value():
     from topic_rl.fsail.report import ablation_table
 

@@ -15,6 +15,10 @@ measured against it.
 Example:
     >>> from topic_rl.fsail.report import write_report  # doctest: +SKIP
     >>> paths = write_report("outputs/fsail/mini")  # doctest: +SKIP
+
+From a shell, e.g. for a grid that ran as several sweeps into one folder::
+
+    python -m topic_rl.fsail.report outputs/fsail/fsail15 [--baseline finetune]
 """
 
 from __future__ import annotations
@@ -346,3 +350,19 @@ class GridReportCallback(Callback):
         out = Path(self.root) / "report"
         print(f"report: {out / 'report.md'} (every table), {len(paths)} files in {out}: "
               "sessions_* (Tables 1-2), tasks_* (Tables 10-11), curves_*/heatmap_*/similarity_* (PNG)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Write the comparison report of every complete "
+                                     "results.json under a folder (into <root>/report).")
+    parser.add_argument("root")
+    parser.add_argument("--baseline", default="finetune", help="the method Final Improv. is measured against")
+    args = parser.parse_args(argv)
+    paths = write_report(args.root, baseline=args.baseline)
+    print(f"{len(paths)} files in {Path(args.root) / 'report'}; every table: {Path(args.root) / 'report' / 'report.md'}")
+
+
+if __name__ == "__main__":
+    main()

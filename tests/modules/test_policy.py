@@ -56,10 +56,52 @@ def test_new_task_entries_need_no_new_parameters(encoder, policy):
     tokens, mask = tokenizer(obs)
     assert tokens.shape[1] == len(ENTRIES) + 1 and mask.all()
     assert sum(p.numel() for p in tokenizer.parameters()) == before
-    with pytest.raises(KeyError, match="register_names"):
+    with pytest.raises(KeyError, match="register_observations"):
         tokenizer(_obs().set(("extra", "never_seen"), torch.randn(4, 3)))
-    with pytest.raises(ValueError, match="max_entry_dim"):
-        StateDictTokenizer(8, max_entry_dim=4)._value(torch.randn(2, 9), 1, "qpos")
+
+
+def test_an_entry_wider_than_max_entry_dim_becomes_named_parts(encoder):
+    torch.manual_seed(0)
+    tok = StateDictTokenizer(8, max_entry_dim=4)
+    obs = TensorDict({"agent": {"qpos": torch.randn(16, 9) * 3 + 1}, "extra": {"tcp_pose": torch.randn(16, 2)}},
+                     batch_size=[16])
+    tok.register_observations([obs], encoder)
+    assert set(tok.names) == {"agent qpos part 1", "agent qpos part 2", "agent qpos part 3", "extra tcp pose"}
+    tok.fit_normalization([obs])
+    part3 = tok.names["agent qpos part 3"]  # the 9th number, then padding
+    assert torch.allclose(tok.value_mean[part3, 0], obs["agent", "qpos"][:, 8].mean())
+    assert (tok.value_mean[part3, 1:] == 0).all()
+    tokens, mask = tok(obs)
+    assert tokens.shape == (16, 4, 8) and mask.all()
+    # each part's token sees its own numbers only
+    changed = obs.clone()
+    changed["agent", "qpos"][:, 8] += 1.0
+    moved = (tok(changed)[0] - tokens).abs().amax((0, 2)) > 0
+    assert moved.tolist() == [False, False, True, False]
+    # a narrow entry's token is the one-token formula, unchanged by the splitting
+    i = tok.names["extra tcp pose"]
+    value = (torch.nn.functional.pad(obs["extra", "tcp_pose"], (0, 2)) - tok.value_mean[i]) / tok.value_std[i]
+    assert torch.allclose(tokens[:, 3], tok.value_proj(value) + tok.name_proj(tok.name_table[i]))
+    wider = obs.clone().set(("agent", "qpos"), torch.randn(16, 13))  # a fourth part nobody registered
+    with pytest.raises(KeyError, match="agent qpos part 4"):
+        tok(wider)
+
+
+def test_draw_svg_observation_tokenizes(encoder):
+    """DrawSVG's stroke vertices and offsets (81 numbers each) exceed the recipes' max_entry_dim=32."""
+    from topic_rl.envs import load_suite
+    from topic_rl.envs.factory import make_env
+
+    suite = load_suite("envs/fsail15.yaml")
+    env = make_env(suite.task("DrawSVG"), suite)
+    obs = env.reset(TensorDict({"episode_seed": torch.tensor(1_000_000)}, batch_size=[]))["observation"]
+    env.close()
+    assert obs["extra", "tcp_to_verts_pos"].numel() > 32
+    tok = StateDictTokenizer(16, max_entry_dim=32)
+    tok.register_observations([obs], encoder)
+    tokens, mask = tok(obs)
+    n_tokens = sum(-(-obs.get(k).numel() // 32) for k in obs.keys(True, True))
+    assert tokens.shape == (n_tokens, 16) and mask.all() and torch.isfinite(tokens).all()
 
 
 def test_prompt_tokens_change_the_output():

@@ -88,7 +88,7 @@ def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool 
     obs = [td["observation"] for td in parts]
     tokenizer = state_tokenizer(policy)
     if encoder is not None:
-        tokenizer.register_names({k for o in obs for k in o.keys(True, True)}, encoder)
+        tokenizer.register_observations(obs, encoder)
     tokenizer.fit_normalization(obs)
     if actions:
         action_head(policy).fit_action_normalization(torch.cat([td["action"] for td in parts]))

@@ -3,7 +3,9 @@
 - :class:`StateDictTokenizer`: one token per entry of ManiSkill's state dict (``agent/qpos``,
   ``extra/tcp_pose``, ...). Token = a shared projection of the zero-padded value plus a
   projection of the frozen text embedding of the entry's *name*, so a new task's new entries
-  get meaningful tokens with no new parameters (register their names first).
+  get meaningful tokens with no new parameters (register their names first). An entry wider
+  than ``max_entry_dim`` (DrawSVG's 81 stroke-vertex numbers) becomes several tokens,
+  one per ``max_entry_dim`` numbers, named ``"<entry> part 1"``, ``"<entry> part 2"``, ...
 - :class:`RGBDTokenizer` (the GPU path): patch tokens per camera plus a view embedding,
   plus proprioception tokens from a :class:`StateDictTokenizer`.
 - :class:`LanguageProjection`: frozen instruction token embeddings -> width C.
@@ -40,12 +42,22 @@ def entry_name(key: tuple[str, ...] | str) -> str:
     return " ".join(p.replace("_", " ") for p in parts)
 
 
+def token_names(key: tuple[str, ...] | str, numel: int, max_entry_dim: int) -> list[str]:
+    """The names of the tokens an entry of ``numel`` numbers becomes: its own name, or one
+    ``"<name> part k"`` per ``max_entry_dim`` numbers when it is wider."""
+    name = entry_name(key)
+    if numel <= max_entry_dim:
+        return [name]
+    return [f"{name} part {k + 1}" for k in range(-(-numel // max_entry_dim))]
+
+
 class StateDictTokenizer(nn.Module):
     """One token per state-dict entry (see module docstring).
 
     Args:
         width: token width C.
-        max_entry_dim: values are zero-padded to this many numbers (an entry wider raises).
+        max_entry_dim: values are zero-padded to this many numbers; a wider entry is split
+            into parts of this many (one token each, see module docstring).
         text_dim: width of the frozen name embeddings.
         obs_noise: std of Gaussian noise added to the normalised values in training mode
             only (a regulariser against compounding errors in closed loop); 0 disables it.
@@ -66,7 +78,11 @@ class StateDictTokenizer(nn.Module):
         self.register_buffer("value_fitted", torch.zeros(0, dtype=torch.bool))
 
     def register_names(self, keys: Iterable[tuple[str, ...] | str], encoder) -> None:
-        """Embed entry names once (frozen); call for every new task's entries before use."""
+        """Embed token names once (frozen); call for every new task's entries before use.
+
+        ``keys`` are entry keys (one token each: entries that fit ``max_entry_dim``) or token
+        names from :func:`token_names`; :meth:`register_observations` finds both from data.
+        """
         # sorted: the table's row order must not depend on the caller's (or a set's) order
         new = sorted({entry_name(k) for k in keys} - set(self.names))
         if not new:
@@ -80,6 +96,16 @@ class StateDictTokenizer(nn.Module):
         self.value_std = torch.cat([self.value_std, self.value_std.new_ones(k, self.max_entry_dim)])
         self.value_fitted = torch.cat([self.value_fitted, self.value_fitted.new_zeros(k)])
 
+    def register_observations(self, observations: Iterable[TensorDictBase], encoder) -> None:
+        """Register the tokens of every entry in ``observations`` (a wide entry: its parts)."""
+        names = set()
+        for obs in observations:
+            for key in obs.keys(include_nested=True, leaves_only=True):
+                value = obs.get(key)
+                numel = value.reshape(*value.shape[:obs.batch_dims], -1).shape[-1]
+                names.update(token_names(key, numel, self.max_entry_dim))
+        self.register_names(names, encoder)
+
     @torch.no_grad()
     def fit_normalization(self, observations: Iterable[TensorDictBase], min_std: float = 1e-2) -> list[str]:
         """Per-entry mean/std from training observations, for entries not fitted before.
@@ -90,10 +116,9 @@ class StateDictTokenizer(nn.Module):
         values: dict[str, list[torch.Tensor]] = {}
         for obs in observations:
             for key in obs.keys(include_nested=True, leaves_only=True):
-                name = entry_name(key)
-                if name in self.names and not self.value_fitted[self.names[name]]:
-                    v = self._value(obs.get(key), obs.batch_dims, key)
-                    values.setdefault(name, []).append(v.reshape(-1, self.max_entry_dim))
+                for name, v in self._tokens_of(key, obs.get(key), obs.batch_dims):
+                    if name in self.names and not self.value_fitted[self.names[name]]:
+                        values.setdefault(name, []).append(v.reshape(-1, self.max_entry_dim))
         for name, parts in values.items():
             v = torch.cat(parts)
             i = self.names[name]
@@ -115,25 +140,26 @@ class StateDictTokenizer(nn.Module):
                 setattr(self, name, torch.empty_like(state_dict[prefix + name]))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
-    def _value(self, value: torch.Tensor, batch_dims: int, key) -> torch.Tensor:
+    def _tokens_of(self, key, value: torch.Tensor, batch_dims: int) -> list[tuple[str, torch.Tensor]]:
+        """``[(token name, zero-padded values [*B, max_entry_dim])]`` of one entry."""
         value = value.float().reshape(*value.shape[:batch_dims], -1)
-        if value.shape[-1] > self.max_entry_dim:
-            raise ValueError(f"state entry {key} has {value.shape[-1]} numbers, more than "
-                             f"max_entry_dim={self.max_entry_dim}; raise max_entry_dim")
-        return F.pad(value, (0, self.max_entry_dim - value.shape[-1]))
+        names = token_names(key, value.shape[-1], self.max_entry_dim)
+        value = F.pad(value, (0, len(names) * self.max_entry_dim - value.shape[-1]))
+        return list(zip(names, value.split(self.max_entry_dim, -1)))
 
     def forward(self, observation: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """Tokens ``[*B, K, C]`` (entries in sorted key order) and mask ``[*B, K]``."""
-        keys = sorted(observation.keys(include_nested=True, leaves_only=True))
-        batch_dims = observation.batch_dims
-        ids = []
-        for key in keys:
-            name = entry_name(key)
-            if name not in self.names:
-                raise KeyError(f"state entry {key} has no name embedding: call "
-                               "register_names(...) with this task's entries first")
-            ids.append(self.names[name])
-        values = torch.stack([self._value(observation.get(k), batch_dims, k) for k in keys], -2)
+        """Tokens ``[*B, K, C]`` (entries in sorted key order, a wide entry's parts in
+        order) and mask ``[*B, K]``."""
+        ids, values = [], []
+        for key in sorted(observation.keys(include_nested=True, leaves_only=True)):
+            for name, value in self._tokens_of(key, observation.get(key), observation.batch_dims):
+                if name not in self.names:
+                    raise KeyError(f"state entry {key} has no name embedding for token {name!r}: "
+                                   "call register_observations(...) (or register_names) with this "
+                                   "task's entries first")
+                ids.append(self.names[name])
+                values.append(value)
+        values = torch.stack(values, -2)
         index = torch.tensor(ids, device=self.name_table.device)
         values = (values - self.value_mean[index]) / self.value_std[index]
         if self.training and self.obs_noise > 0:

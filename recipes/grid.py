@@ -1,7 +1,7 @@
 """The FSAIL grid: methods x shots x seeds (Hydra multirun), then the comparison report.
 
     python recipes/grid.py suite=mini
-    python recipes/grid.py suite=fsail15 seed=0,1,2 eval.repeats=5
+    python recipes/grid.py suite=fsail15 seed=0,1,2 train.steps=8000 eval.repeats=5
 
 Every job is one :mod:`fsail` run; the base session is trained once per seed and shared.
 When the multirun ends the report (``<out_root>/report``) is written and printed.

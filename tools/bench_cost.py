@@ -75,11 +75,12 @@ def measure(method: str, suite, encoder, args) -> dict:
                                               progress=False), **options)
     stream = FSAILStream(suite, args.shots, seed=0, horizon=8, memory_per_task=strategy.memory_per_task,
                          access=strategy.access)
-    session = None
+    session, trained = None, None
     for t in range(2):
         session = stream.session(t)
         strategy.begin_session(session)
-        trained = _numel(strategy.trainable(session)) if method != "topic" or t == 0 else None
+        if t == 1 and method != "topic":
+            trained = _numel(strategy.trainable(session))
         tic = time.perf_counter()
         strategy.fit(session)
         strategy.end_session(session)

@@ -87,7 +87,7 @@ def measure(method: str, suite, encoder, args) -> dict:
         session_s = time.perf_counter() - tic
     if method == "topic":  # one task's prompts and its W
         task = session.new_tasks[0].name
-        trained = strategy.prompts.task_parameters(strategy.slots[task]).numel() + _numel(strategy._weight_params())
+        trained = _numel(strategy.prompts.task_parameters(strategy.slots[task])) + _numel(strategy._weight_params())
     deployed = strategy.eval_policy()
     td = session.partition.sample(args.eval_batch).tensordicts[0][: args.eval_batch]
     return {"deployed_params": _numel(deployed.parameters()), "stored_params": _stored(strategy),

@@ -28,6 +28,13 @@ task's W is trained, stored and merged at that scope; the policy itself keeps R 
 ``W_base``, and the weights are swapped in per task at evaluation
 (:class:`~topic_rl.modules.policy.PerTaskWeights`).
 
+``prompt_attention="read_only"`` with ``prompt_gate=True`` (ours; the paper does not say how
+prompts meet a trained encoder) makes a task's prompts start from the base policy's own
+function: the language and observation tokens do not attend to the prompts, and the prompts'
+contribution ``g ⊙ h(P_hat)`` has a per-task gate ``g`` starting at zero. By default (full
+attention, no gate) fresh prompts perturb the frozen encoder, whose base session never saw
+prompt tokens, and stage 2 first has to recover the base policy's loss (BENCHMARKS.md).
+
 ``new_task_init="graph"`` (ours, not the paper's) uses the relation graph before a new task is
 trained rather than after: the task's descriptor, taken with its still untrained prompts,
 picks its initial W as the softmax(cosine / temperature) mix of the graph's nodes' W (the
@@ -50,6 +57,7 @@ from topic_rl.modules.policy import (
     PerTaskWeights,
     assign_weights,
     instructions_of,
+    policy_encoder,
     policy_weight_names,
     policy_width,
     weights_of,
@@ -78,6 +86,9 @@ class TSP(Strategy):
             ``"graph"`` (its nearest nodes' W, module docstring).
         weight_scope: which parameters are a task's W: ``"head"`` | ``"head+last_block"`` |
             ``"all"`` (module docstring).
+        prompt_attention: ``"full"`` | ``"read_only"``: whether the language and observation
+            tokens attend to the prompts (module docstring).
+        prompt_gate: a per-task gate on the prompts' contribution, starting at zero.
     """
 
     name = "tsp"
@@ -88,12 +99,16 @@ class TSP(Strategy):
                  stage2_steps: int | None = None, descriptor_samples: int = 512,
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
                  temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
-                 weight_scope: str = "head", new_task_init: str = "current", **kwargs):
+                 weight_scope: str = "head", new_task_init: str = "current",
+                 prompt_attention: str = "full", prompt_gate: bool = False, **kwargs):
         super().__init__(policy, encoder, **kwargs)
         width = policy_width(policy)
         self.num_prompts, self.projection = num_prompts, projection
-        self.prompts = TaskSpecificPrompts(num_prompts, width, task_key=TASK_KEY)
-        self.fusion = PromptFusion(width, num_prompts, projection)
+        self.prompts = TaskSpecificPrompts(num_prompts, width, task_key=TASK_KEY, gated=prompt_gate)
+        self.fusion = PromptFusion(width, num_prompts, projection, gated=prompt_gate)
+        # the plain policy (no prompts) is unaffected by this setting
+        policy_encoder(policy).prompt_attention = prompt_attention
+        self.prompt_attention, self.prompt_gate = prompt_attention, prompt_gate
         self.lookup = InstructionTaskLookup(instructions_of(policy), encoder, out_key=TASK_KEY)
         self.graph = TaskRelationGraph(relation, temperature)
         self.lambda1, self.lambda2, self.ces_normalize = lambda1, lambda2, ces_normalize
@@ -153,7 +168,7 @@ class TSP(Strategy):
         assign_weights(self.policy, init)
         weights = [p.requires_grad_(True) for p in self._weight_params()]
         module = self._task_policy()
-        params = [self.prompts.task_parameters(slot), *weights]
+        params = [*self.prompts.task_parameters(slot), *weights]
         if train_fusion:
             params += list(self.fusion.parameters())
         trainer = BCTrainer(module, cfg, params=params, logger=self.logger,
@@ -251,6 +266,8 @@ class TSP(Strategy):
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
                "stage2_steps": self.stage2_cfg.steps, "task_heads": self.task_heads,
                "weight_scope": self.weight_scope, "new_task_init": self.new_task_init}
+        if self.prompt_attention != "full" or self.prompt_gate:  # absent by default: older runs resume
+            out.update(prompt_attention=self.prompt_attention, prompt_gate=self.prompt_gate)
         if self.use_ces:
             out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation,
                        ces_normalize=self.ces_normalize)

@@ -238,12 +238,17 @@ def instructions_of(policy: TensorDictSequential) -> tuple[str, ...]:
     raise ValueError("this policy has no InstructionTable")
 
 
-def policy_width(policy: TensorDictSequential) -> int:
-    """Token width C of the policy's MVTE."""
+def policy_encoder(policy: TensorDictSequential) -> MultiViewTransformer:
+    """The policy's MVTE (e.g. to set its ``prompt_attention``)."""
     for module in policy.module:
         if isinstance(module.module, MultiViewTransformer):
-            return module.module.segment.shape[-1]
+            return module.module
     raise ValueError("this policy has no MultiViewTransformer")
+
+
+def policy_width(policy: TensorDictSequential) -> int:
+    """Token width C of the policy's MVTE."""
+    return policy_encoder(policy).segment.shape[-1]
 
 
 def state_tokenizer(policy: TensorDictSequential) -> StateDictTokenizer:

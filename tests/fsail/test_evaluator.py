@@ -103,3 +103,26 @@ def test_record_video_of_a_scripted_replay(demo_cache, tiny_suite, tmp_path):
     assert evaluator.record_video(replay, task, seed, path)  # the demo succeeds on camera too
     frames = imageio.mimread(path)
     assert len(frames) > 5 and frames[0].ndim == 3 and frames[0].std() > 1
+
+
+def test_a_policy_in_training_mode_acts_in_eval_mode_and_gets_its_modes_back(tiny_suite):
+    # a policy loaded from a checkpoint is in training mode (torch's default): its rollouts must
+    # not carry training-time observation noise
+    from dataclasses import replace
+
+    class ModeRecorder(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.inner = torch.nn.Linear(1, 1)
+            self.modes = []
+
+        def forward(self, td):
+            self.modes.append((self.training, self.inner.training))
+            return td.set("action_chunk", torch.zeros(td.shape[0], 4, 7))
+
+    policy = ModeRecorder()
+    policy.inner.eval()  # a mixed state is restored as it was
+    short = replace(tiny_suite.task("PushCube"), max_episode_steps=4)
+    Evaluator(tiny_suite, EvalConfig(num_workers=1, progress=False)).run_episodes(policy, short, [10])
+    assert policy.modes and set(policy.modes) == {(False, False)}
+    assert policy.training and not policy.inner.training

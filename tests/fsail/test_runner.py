@@ -123,3 +123,26 @@ def test_stage_two_is_the_same_whether_the_shared_base_was_trained_or_loaded(tin
         wa, wb = TensorDict(wa, []), TensorDict(wb, [])
         assert all(torch.equal(wa[k], wb[k]) for k in wa.keys(True, True))
     assert all(torch.equal(x, y) for x, y in zip(a["descriptors"], b["descriptors"]))
+
+
+def test_checkpoints_and_the_base_evaluation_match_by_suite_content_not_path(tiny_suite_path, tmp_path):
+    # a clone elsewhere (or a moved checkout) must resume its runs and reuse the shared evaluation
+    from topic_rl.envs import load_suite
+    from topic_rl.fsail.runner import _eval_fingerprint, fingerprints_match
+
+    copy = tmp_path / "elsewhere" / tiny_suite_path.name
+    copy.parent.mkdir()
+    copy.write_text(tiny_suite_path.read_text())
+    here, there = (Evaluator(load_suite(p), EvalConfig(episodes=1)) for p in (tiny_suite_path, copy))
+    assert _eval_fingerprint(here) == _eval_fingerprint(there)
+    changed = tmp_path / "changed" / tiny_suite_path.name
+    changed.parent.mkdir()
+    changed.write_text(tiny_suite_path.read_text() + "\n# edited\n")
+    edited = _eval_fingerprint(Evaluator(load_suite(changed), EvalConfig(episodes=1)))
+    assert not fingerprints_match(edited, _eval_fingerprint(here), tiny_suite_path)
+    # fingerprints written before this (the suite's path, no hash) still match by file name
+    current = {"run": {"method": "finetune"}, **_eval_fingerprint(here)}
+    legacy = {**{k: v for k, v in current.items() if k != "suite_sha256"}, "suite": str(copy)}
+    assert fingerprints_match(legacy, current, tiny_suite_path)
+    assert not fingerprints_match({**legacy, "run": {"method": "replay"}}, current, tiny_suite_path)
+    assert not fingerprints_match({**legacy, "suite": str(copy.with_name("other.yaml"))}, current, tiny_suite_path)

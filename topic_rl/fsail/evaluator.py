@@ -21,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torch import nn
 from torchrl.envs import ParallelEnv, SerialEnv
 from tqdm import tqdm
 
@@ -126,7 +128,15 @@ class Evaluator:
         return list(range(start, start + n))
 
     def run_episodes(self, policy, task: TaskSpec, seeds: list[int]) -> torch.Tensor:
-        """``success_once`` (bool ``[len(seeds)]``, in seed order) of the policy on ``seeds``."""
+        """``success_once`` (bool ``[len(seeds)]``, in seed order) of the policy on ``seeds``.
+
+        An ``nn.Module`` policy acts in eval mode (no training-time observation noise or
+        dropout) and gets its own modes back afterwards.
+        """
+        with eval_mode(policy):
+            return self._run_episodes(policy, task, seeds)
+
+    def _run_episodes(self, policy, task: TaskSpec, seeds: list[int]) -> torch.Tensor:
         workers = max(1, min(self.cfg.num_workers, len(seeds)))
         fns = worker_env_fns(task, self.suite, workers, seeds)
         if self.cfg.backend not in ("parallel", "serial"):
@@ -190,16 +200,17 @@ class Evaluator:
         executor = ChunkExecutor(1, self.cfg)
         frames, success = [], False
         try:
-            td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
-            frames.append(env.render().numpy())
-            while True:
-                action = executor.act(policy, td.unsqueeze(0))[0]
-                nxt = env.step(td.set("action", action))["next"]
+            with eval_mode(policy):
+                td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
                 frames.append(env.render().numpy())
-                success |= bool(nxt["success"])
-                if bool(nxt["done"]):
-                    break
-                td = nxt
+                while True:
+                    action = executor.act(policy, td.unsqueeze(0))[0]
+                    nxt = env.step(td.set("action", action))["next"]
+                    frames.append(env.render().numpy())
+                    success |= bool(nxt["success"])
+                    if bool(nxt["done"]):
+                        break
+                    td = nxt
         finally:
             env.close()
         path = Path(path)
@@ -224,6 +235,22 @@ class Evaluator:
             success = self.run_episodes(policy, task, seeds).float()
             out[task.name] = success.reshape(repeats, -1).mean(-1)
         return TensorDict(out, batch_size=[])
+
+
+@contextlib.contextmanager
+def eval_mode(policy):
+    """``policy`` (an ``nn.Module``; anything else is left as it is) in eval mode for a rollout,
+    each submodule's own mode restored afterwards."""
+    if not isinstance(policy, nn.Module):
+        yield policy
+        return
+    modes = [(m, m.training) for m in policy.modules()]
+    policy.eval()
+    try:
+        yield policy
+    finally:
+        for module, training in modes:
+            module.training = training
 
 
 def _carry(td: TensorDictBase, nxt: TensorDictBase, active: torch.Tensor) -> TensorDictBase:

@@ -21,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import asdict
@@ -40,10 +41,24 @@ class RunCheckpointError(RuntimeError):
 
 
 def _eval_fingerprint(evaluator) -> dict:
-    # settings that change what is measured; progress bars and video recording do not
+    # settings that change what is measured; progress bars and video recording do not. The
+    # suite counts by name and content, not by path: another clone or a moved checkout matches
     cfg = {k: v for k, v in asdict(evaluator.cfg).items()
            if k not in ("progress", "video_dir", "video_episodes")}
-    return {"eval": cfg, "suite": str(evaluator.suite.path)}
+    text = Path(evaluator.suite.path).read_bytes()
+    return {"eval": cfg, "suite": evaluator.suite.name, "suite_sha256": hashlib.sha256(text).hexdigest()[:16]}
+
+
+def fingerprints_match(stored: dict, current: dict, suite_path: str | Path) -> bool:
+    """``stored == current``; a fingerprint written before suites counted by content (its
+    ``suite`` the file's path, no hash) matches when the file name and everything else agree."""
+    if stored == current:
+        return True
+    if "suite_sha256" in stored or "suite_sha256" not in current:
+        return False
+    legacy = {k: v for k, v in current.items() if k != "suite_sha256"}
+    legacy["suite"] = stored.get("suite")
+    return stored == legacy and Path(str(stored.get("suite"))).name == Path(suite_path).name
 
 
 def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, logger=None,
@@ -77,7 +92,7 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
     ckpt_path = out_dir / CHECKPOINT
     if ckpt_path.is_file():
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if state["fingerprint"] != fingerprint:
+        if not fingerprints_match(state["fingerprint"], fingerprint, stream.suite.path):
             raise RunCheckpointError(
                 f"{ckpt_path}: written by another run configuration; use another output folder "
                 "or delete this one to start over")
@@ -165,7 +180,7 @@ def _evaluate_session(strategy, evaluator, session, base: Path | None) -> dict:
     cache = base / "eval.json" if base is not None and getattr(strategy, "shares_base_eval", True) else None
     if cache is not None and cache.is_file():
         stored = json.loads(cache.read_text())
-        if stored["fingerprint"] == fingerprint:
+        if fingerprints_match(stored["fingerprint"], fingerprint, evaluator.suite.path):
             return {k: torch.tensor(v) for k, v in stored["success"].items()}
     result = evaluator.evaluate(strategy.eval_policy(), session.seen_tasks)
     row = {k: v.float() for k, v in result.items()}

@@ -1,0 +1,118 @@
+"""What TSP's stage 2 costs and gains, in BC loss on each base task's own demos.
+
+Loads a finished (or checkpointed) ``tsp``/``topic`` run folder (``results.json`` and
+``checkpoint.pt`` of ``recipes/fsail.py``) and, for every base task, evaluates the BC loss
+(the training loss: L1 in normalised action units; eval mode, so no observation noise) on
+fixed batches of that task's demos under four policies:
+
+- ``plain``: the base policy, no prompts (``W_base``);
+- ``fresh``: fresh prompts (the stage's starting point: random, gate at zero) and ``W_base``;
+- ``prompts``: the task's trained prompts with ``W_base``;
+- ``own``: the task's trained prompts with its own stage-2 ``W_i`` (what session 0 evaluates).
+
+``fresh / plain`` above 1 means that adding prompts to the frozen base encoder makes it worse
+before stage 2 trains anything; ``own / plain`` above 1 means stage 2 did not recover it.
+Last line: JSON with the per-task losses and the mean ratios.
+
+    python tools/bench_stage2.py outputs/fsail15_low/topic/1shot/seed0 [--batches 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+import topic_rl  # noqa: F401  (Vulkan before sapien)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def load_run(run: Path):
+    """The run's strategy (state from its checkpoint) and its stream."""
+    from omegaconf import OmegaConf
+
+    from topic_rl.continual import make_strategy
+    from topic_rl.fsail.stream import FSAILStream
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    sys.path.insert(0, str(REPO / "recipes"))
+    from utils import bc_config, make_cfg_policy, make_suite
+
+    results, ckpt = run / "results.json", run / "checkpoint.pt"
+    for path in (results, ckpt):
+        if not path.is_file():
+            raise SystemExit(f"{path}: missing; pass the folder of a tsp/topic run of recipes/fsail.py")
+    cfg = OmegaConf.create(json.loads(results.read_text())["config"])
+    if cfg.method.name not in ("tsp", "topic"):
+        raise SystemExit(f"{results}: a {cfg.method.name} run; stage 2 exists only in tsp and topic runs")
+    suite = make_suite(cfg.suite)
+    encoder = FrozenTextEncoder()
+    policy = make_cfg_policy(cfg, suite, encoder)
+    strategy = make_strategy(cfg.method.name, policy, encoder, base=bc_config(cfg.train),
+                             session=bc_config(cfg.session), logger=None,
+                             **OmegaConf.to_container(cfg.method.options, resolve=True))
+    strategy.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False)["strategy"])
+    stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=cfg.policy.horizon,
+                         memory_per_task=strategy.memory_per_task, access=strategy.access)
+    return strategy, stream
+
+
+@torch.no_grad()
+def stage2_losses(strategy, stream, batches: int = 4, batch_size: int = 256) -> dict[str, dict[str, float]]:
+    from topic_rl.continual.trainer import batch_bc_loss, make_bc_loss
+    from topic_rl.data.buffers import SessionPartition
+
+    session = stream.session(0)
+    policy, module = strategy.policy.eval(), strategy._task_policy().eval()
+    out = {}
+    for task in session.new_tasks:
+        slot = strategy.slots[task.name]
+        view = SessionPartition(0, {task.name: session.partition.task_buffer(task.name)})
+        torch.manual_seed(slot)
+        data = [view.sample(batch_size) for _ in range(batches)]
+
+        def loss(m, data=data) -> float:
+            return sum(batch_bc_loss(make_bc_loss(m), b).item() for b in data) / len(data)
+
+        params = strategy.prompts.task_parameters(slot)
+        trained = [p.detach().clone() for p in params]
+        row = {}
+        with strategy.w_base.to_module(policy):
+            row["plain"] = loss(policy)
+            row["prompts"] = loss(module)
+            params[0].copy_(torch.randn_like(params[0]) * strategy.prompts.table.init_std)
+            for gate in params[1:]:
+                gate.zero_()
+            row["fresh"] = loss(module)
+            for p, value in zip(params, trained):
+                p.copy_(value)
+        with strategy.slot_weights[slot].to_module(policy):
+            row["own"] = loss(module)
+        out[task.name] = {k: round(v, 5) for k, v in row.items()}
+        print(f"{task.name:18s} " + "  ".join(f"{k} {v:.4f}" for k, v in out[task.name].items()), flush=True)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", type=Path, help="a tsp/topic run folder of recipes/fsail.py")
+    parser.add_argument("--batches", type=int, default=4, help="batches of 256 per task")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    strategy, stream = load_run(args.run)
+    losses = stage2_losses(strategy, stream, args.batches)
+
+    def mean_ratio(key: str) -> float:
+        return round(sum(r[key] / r["plain"] for r in losses.values()) / len(losses), 3)
+
+    print(json.dumps({"run": str(args.run), "describe": strategy.describe(), "losses": losses,
+                      "fresh_over_plain": mean_ratio("fresh"), "prompts_over_plain": mean_ratio("prompts"),
+                      "own_over_plain": mean_ratio("own")}))
+
+
+if __name__ == "__main__":
+    main()

@@ -8,7 +8,9 @@ fixed batches of that task's demos under four policies:
 - ``plain``: the base policy, no prompts (``W_base``);
 - ``fresh``: fresh prompts (the stage's starting point: random, gate at zero) and ``W_base``;
 - ``prompts``: the task's trained prompts with ``W_base``;
-- ``own``: the task's trained prompts with its own stage-2 ``W_i`` (what session 0 evaluates).
+- ``own``: the task's trained prompts with its own stage-2 ``W_i`` (what session 0 evaluates);
+
+and, with gated prompts, ``gate_abs_mean``: the mean ``|g|`` of the task's trained gate.
 
 ``fresh / plain`` above 1 means that adding prompts to the frozen base encoder makes it worse
 before stage 2 trains anything; ``own / plain`` above 1 means stage 2 did not recover it.
@@ -92,6 +94,8 @@ def stage2_losses(strategy, stream, batches: int = 4, batch_size: int = 256) -> 
                 p.copy_(value)
         with strategy.slot_weights[slot].to_module(policy):
             row["own"] = loss(module)
+        if len(params) > 1:  # gated prompts: how far the gate moved from zero
+            row["gate_abs_mean"] = params[1].abs().mean().item()
         out[task.name] = {k: round(v, 5) for k, v in row.items()}
         print(f"{task.name:18s} " + "  ".join(f"{k} {v:.4f}" for k, v in out[task.name].items()), flush=True)
     return out

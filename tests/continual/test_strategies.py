@@ -224,3 +224,29 @@ def test_tsp_gated_read_only_prompts_start_a_task_at_the_policy_without_prompts(
         plain = strategy.policy(obs.clone())["action_chunk"]
     assert torch.allclose(strategy.eval_policy()(obs.clone())["action_chunk"], plain, atol=1e-5)
     assert "prompt_gate" not in _strategy("tsp", tiny_suite, encoder).describe()  # older runs still resume
+
+
+def test_tsp_base_prompts_are_trained_in_stage_one_and_seed_new_tasks(tiny_suite, demo_cache, encoder):
+    strategy = _strategy("tsp", tiny_suite, encoder, stage2_steps=10, base_prompts=True)
+    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache)
+    base = stream.session(0)
+    strategy.begin_session(base)
+    assert list(strategy.slots) == ["PushCube", "PullCube"]  # the base tasks' prompts exist before stage 1
+    start = [p.detach().clone() for p in strategy.prompts.table.slots]
+    backbone = {k: p.detach().clone() for k, p in strategy.policy.named_parameters() if p.requires_grad}
+    strategy.fit(base)
+    after_stage1 = [p.detach().clone() for p in strategy.prompts.table.slots]
+    assert all(not torch.equal(a, b) for a, b in zip(start, after_stage1))  # trained with R and W_base
+    assert any(not torch.equal(backbone[k], p) for k, p in strategy.policy.named_parameters() if k in backbone)
+    strategy.end_session(base)
+    assert len(strategy.prompts.table) == 2  # stage 2 reuses the base tasks' slots
+    session = stream.session(1)
+    strategy.begin_session(session)
+    stage2 = torch.stack([p.detach().clone() for p in strategy.prompts.table.slots]).mean(0)
+    strategy._new_task(session.new_tasks[0])
+    assert torch.equal(strategy.prompts.table.slots[2].detach(), stage2)  # a new task starts at their mean
+    sig = strategy.base_signature()
+    assert sig["base_prompts"] and sig["num_prompts"] == 5
+    assert strategy.describe()["base_prompts"]
+    plain = _strategy("tsp", tiny_suite, encoder)
+    assert plain.base_signature() is None and "base_prompts" not in plain.describe()  # older runs resume

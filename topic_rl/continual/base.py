@@ -128,6 +128,19 @@ class Strategy:
         self.policy.load_state_dict(state["policy"])
         self.trained_steps = int(state.get("trained_steps", 0))
 
+    def base_signature(self) -> dict | None:
+        """What, beyond the policy and its base-training settings, makes this method's base
+        session its own; ``None`` (default): the plain base policy, shared by every method."""
+        return None
+
+    def base_state(self) -> dict:
+        """What a shared base session stores (default: the policy's state dict)."""
+        return self.policy.state_dict()
+
+    def load_base_state(self, state: dict) -> None:
+        """Load what :meth:`base_state` returned (after :meth:`begin_session` of session 0)."""
+        self.policy.load_state_dict(state)
+
     def extras(self) -> dict:
         """Method-specific results for ``results.json`` (JSON-able), e.g. TOPIC's graph."""
         return {}

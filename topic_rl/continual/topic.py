@@ -35,6 +35,13 @@ contribution ``g ⊙ h(P_hat)`` has a per-task gate ``g`` starting at zero. By d
 attention, no gate) fresh prompts perturb the frozen encoder, whose base session never saw
 prompt tokens, and stage 2 first has to recover the base policy's loss (BENCHMARKS.md).
 
+``base_prompts=True`` (ours; SPEC 4 trains the prompts from stage 2 on) gives the base tasks
+their prompts already in stage 1: R, ``W_base`` and every base task's prompts are trained
+together, so the encoder learns to read prompt tokens, stage 2 starts from trained prompts,
+and a new task's prompts start from the mean of the prompts trained so far (not from
+noise). This base session is TSP's own (``base_signature``), not the one the other methods
+share.
+
 ``new_task_init="graph"`` (ours, not the paper's) uses the relation graph before a new task is
 trained rather than after: the task's descriptor, taken with its still untrained prompts,
 picks its initial W as the softmax(cosine / temperature) mix of the graph's nodes' W (the
@@ -89,6 +96,7 @@ class TSP(Strategy):
         prompt_attention: ``"full"`` | ``"read_only"``: whether the language and observation
             tokens attend to the prompts (module docstring).
         prompt_gate: a per-task gate on the prompts' contribution, starting at zero.
+        base_prompts: train the base tasks' prompts in stage 1 too (module docstring).
     """
 
     name = "tsp"
@@ -100,7 +108,8 @@ class TSP(Strategy):
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
                  temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
                  weight_scope: str = "head", new_task_init: str = "current",
-                 prompt_attention: str = "full", prompt_gate: bool = False, **kwargs):
+                 prompt_attention: str = "full", prompt_gate: bool = False, base_prompts: bool = False,
+                 **kwargs):
         super().__init__(policy, encoder, **kwargs)
         width = policy_width(policy)
         self.num_prompts, self.projection = num_prompts, projection
@@ -109,6 +118,7 @@ class TSP(Strategy):
         # the plain policy (no prompts) is unaffected by this setting
         policy_encoder(policy).prompt_attention = prompt_attention
         self.prompt_attention, self.prompt_gate = prompt_attention, prompt_gate
+        self.base_prompts = base_prompts
         self.lookup = InstructionTaskLookup(instructions_of(policy), encoder, out_key=TASK_KEY)
         self.graph = TaskRelationGraph(relation, temperature)
         self.lambda1, self.lambda2, self.ces_normalize = lambda1, lambda2, ces_normalize
@@ -142,7 +152,10 @@ class TSP(Strategy):
                               task_key=TASK_KEY).eval()
 
     def _new_task(self, task) -> int:
-        slot = self.prompts.add_task()
+        init = None
+        if self.base_prompts and len(self.prompts.table):  # start where the encoder has seen prompts
+            init = torch.stack(list(self.prompts.table.slots)).mean(0)
+        slot = self.prompts.add_task(init)
         self.lookup.register(slot, [task.instruction_id])
         self.slots[task.name] = slot
         return slot
@@ -182,6 +195,24 @@ class TSP(Strategy):
         assign_weights(self.policy, self.w_base)
 
     # ------------------------------------------------------------------ session hooks
+    def begin_session(self, session) -> None:
+        super().begin_session(session)
+        if session.index == 0 and self.base_prompts:  # stage 1 trains the base tasks' prompts too
+            for task in session.new_tasks:
+                if task.name not in self.slots:
+                    self._new_task(task)
+
+    def train_module(self, session) -> nn.Module:
+        if session.index == 0 and self.base_prompts:
+            return self._task_policy()
+        return super().train_module(session)
+
+    def trainable(self, session) -> list[nn.Parameter]:
+        params = super().trainable(session)
+        if session.index == 0 and self.base_prompts:
+            params += [p for p in [*self.prompts.parameters(), *self.fusion.parameters()] if p.requires_grad]
+        return params
+
     def fit(self, session, checkpoint=None) -> dict:
         if session.index == 0:
             return super().fit(session, checkpoint)  # stage 1: the plain base policy
@@ -201,7 +232,8 @@ class TSP(Strategy):
             part = session.partition
             for task in session.new_tasks:
                 view = SessionPartition(0, {task.name: part.task_buffer(task.name)})
-                self._train_task(task, self._new_task(task), view, self.stage2_cfg, self.w_base,
+                slot = self.slots[task.name] if task.name in self.slots else self._new_task(task)
+                self._train_task(task, slot, view, self.stage2_cfg, self.w_base,
                                  self.projection != "avg", 0)
             self.fusion.requires_grad_(False)
             self.current = self.w_base.clone()
@@ -227,6 +259,25 @@ class TSP(Strategy):
         return self.policy_with(self.current)
 
     # ------------------------------------------------------------------ state
+    def base_signature(self) -> dict | None:
+        if not self.base_prompts:
+            return None  # stage 1 is the plain base policy every method shares
+        return {"base_prompts": True, "num_prompts": self.num_prompts, "projection": self.projection,
+                "prompt_attention": self.prompt_attention, "prompt_gate": self.prompt_gate}
+
+    def base_state(self) -> dict:
+        if not self.base_prompts:
+            return super().base_state()
+        return {"policy": self.policy.state_dict(), "prompts": self.prompts.state_dict(),
+                "fusion": self.fusion.state_dict()}
+
+    def load_base_state(self, state: dict) -> None:
+        if not self.base_prompts:
+            return super().load_base_state(state)
+        self.policy.load_state_dict(state["policy"])
+        self.prompts.load_state_dict(state["prompts"])
+        self.fusion.load_state_dict(state["fusion"])
+
     def state_dict(self) -> dict:
         return {**super().state_dict(), "prompts": self.prompts.state_dict(),
                 "fusion": self.fusion.state_dict(), "lookup": self.lookup.state_dict(),
@@ -268,6 +319,8 @@ class TSP(Strategy):
                "weight_scope": self.weight_scope, "new_task_init": self.new_task_init}
         if self.prompt_attention != "full" or self.prompt_gate:  # absent by default: older runs resume
             out.update(prompt_attention=self.prompt_attention, prompt_gate=self.prompt_gate)
+        if self.base_prompts:
+            out["base_prompts"] = True
         if self.use_ces:
             out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation,
                        ces_normalize=self.ces_normalize)

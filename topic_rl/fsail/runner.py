@@ -8,9 +8,10 @@ with the same arguments resumes at the first unfinished session; since every ses
 batches and seeds are fixed by ``(seed, session)`` it ends with the same matrix.
 
 The base session can be shared (``base_dir``): the first run trains it and stores the
-policy and its evaluation there; every later run with the same base folder (same suite,
-seed, policy and base training settings, which the caller encodes in the folder name)
-loads them instead of training again. Methods whose session-0 policy is not the plain
+strategy's ``base_state()`` (the policy's weights, by default) and its evaluation there;
+every later run with the same base folder (same suite, seed, policy and base training
+settings, and the strategy's ``base_signature()``, which the caller encodes in the folder
+name) loads them instead of training again. Methods whose session-0 policy is not the plain
 base policy set ``shares_base_eval = False`` and are evaluated themselves.
 
 Example:
@@ -111,14 +112,13 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         strategy.begin_session(session)
         base = Path(base_dir) if base_dir is not None and t == 0 else None
         if base is not None and (base / "policy.pt").is_file():
-            strategy.policy.load_state_dict(torch.load(base / "policy.pt", map_location="cpu",
-                                                       weights_only=False))
+            strategy.load_base_state(torch.load(base / "policy.pt", map_location="cpu", weights_only=False))
             train_stats = {"shared_base": str(base)}
         else:
             ckpt = (base / "train.pt") if base is not None else out_dir / f"session{t}_train.pt"
             train_stats = strategy.fit(session, checkpoint=ckpt)
             if base is not None:
-                atomic_save(strategy.policy.state_dict(), base / "policy.pt")
+                atomic_save(strategy.base_state(), base / "policy.pt")
             ckpt.unlink(missing_ok=True)
         # what end_session draws must not depend on whether fit trained or loaded the base
         torch.manual_seed(stream.seed * 1000 + t + 500_000)

@@ -60,7 +60,7 @@ def config_hash(*parts) -> str:
 
     from omegaconf import OmegaConf
 
-    blob = json.dumps([OmegaConf.to_container(p, resolve=True) if hasattr(p, "keys") else p
+    blob = json.dumps([OmegaConf.to_container(p, resolve=True) if OmegaConf.is_config(p) else p
                        for p in parts], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:10]
 

@@ -9,6 +9,8 @@ fixed batches of that task's demos under four policies:
 - ``fresh``: fresh prompts (the stage's starting point: random, gate at zero) and ``W_base``;
 - ``prompts``: the task's trained prompts with ``W_base``;
 - ``own``: the task's trained prompts with its own stage-2 ``W_i`` (what session 0 evaluates);
+- ``shared`` (from a checkpoint after session 1 on, one shared head): the task's prompts with
+  the head every seen task acts with at that checkpoint (``topic``: the CES merge);
 
 and, with gated prompts, ``gate_abs_mean``: the mean ``|g|`` of the task's trained gate.
 
@@ -98,6 +100,9 @@ def stage2_losses(strategy, stream, batches: int = 4, batch_size: int = 256) -> 
                 p.copy_(value)
         with strategy.slot_weights[slot].to_module(policy):
             row["own"] = loss(module)
+        if strategy.sessions_done > 1 and not strategy.task_heads:
+            with strategy.current.to_module(policy):
+                row["shared"] = loss(module)
         if len(params) > 1:  # gated prompts: how far the gate moved from zero
             row["gate_abs_mean"] = params[1].abs().mean().item()
         out[task.name] = {k: round(v, 5) for k, v in row.items()}
@@ -122,6 +127,8 @@ def main() -> None:
     out = {"run": str(args.run), "describe": strategy.describe(), "losses": losses,
            "fresh_over_plain": mean_ratio("fresh"), "prompts_over_plain": mean_ratio("prompts"),
            "own_over_plain": mean_ratio("own")}
+    if all("shared" in r for r in losses.values()):
+        out["shared_over_plain"] = mean_ratio("shared")
     if args.reference is not None:
         print(f"reference: {args.reference}", flush=True)
         reference = stage2_losses(*load_run(args.reference), args.batches)
@@ -129,6 +136,8 @@ def main() -> None:
             raise SystemExit(f"{args.reference}: other base tasks than {args.run}; pass a run of the same suite")
         out.update(reference=str(args.reference), reference_losses=reference,
                    own_over_reference_plain=mean_ratio("own", reference))
+        if "shared_over_plain" in out:
+            out["shared_over_reference_plain"] = mean_ratio("shared", reference)
     print(json.dumps(out))
 
 

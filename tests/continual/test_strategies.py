@@ -250,3 +250,29 @@ def test_tsp_base_prompts_are_trained_in_stage_one_and_seed_new_tasks(tiny_suite
     assert strategy.describe()["base_prompts"]
     plain = _strategy("tsp", tiny_suite, encoder)
     assert plain.base_signature() is None and "base_prompts" not in plain.describe()  # older runs resume
+
+
+def test_bench_stage2_losses_cover_the_shared_merged_head_and_leave_prompts_untouched(tiny_suite, demo_cache,
+                                                                                     encoder):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "bench_stage2.py"
+    spec = importlib.util.spec_from_file_location("bench_stage2", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    strategy = _strategy("topic", tiny_suite, encoder, stage2_steps=10, base_prompts=True)
+    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache)
+    for session in stream:
+        strategy.begin_session(session)
+        strategy.fit(session)
+        strategy.end_session(session)
+    prompts = [p.detach().clone() for p in strategy.prompts.table.slots]
+    fresh_stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache)  # as the tool opens it
+    losses = bench.stage2_losses(strategy, fresh_stream, batches=1, batch_size=32)
+    assert list(losses) == ["PushCube", "PullCube"]  # the base tasks
+    for row in losses.values():
+        assert set(row) == {"plain", "prompts", "fresh", "own", "shared"}  # one shared head after session 1
+        assert row["plain"] != row["prompts"]  # a base trained with prompts depends on them
+    assert all(torch.equal(a, b) for a, b in zip(prompts, strategy.prompts.table.slots))

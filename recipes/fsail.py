@@ -53,8 +53,9 @@ def run(cfg: DictConfig) -> float:
     evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval, resolve=True)))
     suite_text = Path(suite.path).read_text()
     extra = [] if suite is full_suite else [cfg.base_tasks]
-    if strategy.base_signature() is not None:  # a method-specific base session gets its own folder
-        extra.append(strategy.base_signature())
+    signature = strategy.base_signature()
+    if signature is not None:  # a method-specific base session gets its own folder
+        extra.append(signature)
     base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)
     base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
     identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes")])

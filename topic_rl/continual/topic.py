@@ -215,7 +215,7 @@ class TSP(Strategy):
 
     def fit(self, session, checkpoint=None) -> dict:
         if session.index == 0:
-            return super().fit(session, checkpoint)  # stage 1: the plain base policy
+            return super().fit(session, checkpoint)  # stage 1 (with the base tasks' prompts if base_prompts)
         self._freeze_backbone()
         part = session.partition
         for task in session.new_tasks:  # stage 3, each new task on its own shots

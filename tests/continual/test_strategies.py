@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from topic_rl.continual import MixedSource, make_strategy
-from topic_rl.continual.trainer import BCConfig
+from topic_rl.continual.trainer import BCConfig, batch_bc_loss, make_bc_loss
 from topic_rl.envs.factory import make_env
 from topic_rl.fsail.stream import FSAILStream
 from topic_rl.modules.policy import action_head, make_policy
@@ -57,16 +57,28 @@ def _reset(env, seed):
     return env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
 
 
-def test_replay_mixes_memory_into_every_batch(tiny_suite, demo_cache, encoder):
-    strategy = _strategy("replay", tiny_suite, encoder, memory_per_task=1, replay_fraction=0.5)
+@pytest.mark.parametrize("fraction, current_share", [(0.25, 0.75), (None, 1 / 3)])
+def test_replay_mixes_memory_into_every_batch_by_its_fraction(tiny_suite, demo_cache, encoder, fraction,
+                                                              current_share):
+    strategy = _strategy("replay", tiny_suite, encoder, memory_per_task=1, replay_fraction=fraction)
     sessions = list(_sessions(strategy, tiny_suite, demo_cache))
+    assert sessions[-1].memory.num_episodes() == {"PushCube": 1, "PullCube": 1}
     source = strategy.training_source(sessions[-1])
     assert isinstance(source, MixedSource)
-    batch = source.sample(16)
-    # one current task + two remembered ones, same share each
-    assert sorted(int(td["instruction"][0]) for td in batch.tensordicts) == sorted(
-        tiny_suite.task(n).instruction_id for n in ("PickCube", "PushCube", "PullCube"))
-    assert sessions[-1].memory.num_episodes() == {"PushCube": 1, "PullCube": 1}
+    batch = source.sample(24)
+    ids = {tiny_suite.task(n).instruction_id: n for n in ("PickCube", "PushCube", "PullCube")}
+    parts = {ids[int(td["instruction"][0])]: td for td in batch.tensordicts}
+    assert sorted(parts) == sorted(ids.values())  # the current task and both remembered ones
+    # samples and loss weights follow the fraction (None: every seen task weighs the same)
+    weights = {n: float(td["loss_weight"][0]) for n, td in parts.items()}
+    assert weights["PickCube"] == pytest.approx(current_share)
+    assert weights["PushCube"] == weights["PullCube"] == pytest.approx((1 - current_share) / 2)
+    assert parts["PickCube"].numel() == round(24 * current_share)
+    assert parts["PushCube"].numel() == parts["PullCube"].numel() == round(24 * (1 - current_share)) // 2
+    # and the BC loss is that weighted mean of the tasks' losses
+    loss = make_bc_loss(strategy.policy)
+    expected = sum(weights[n] * loss(td)["loss_bc"] for n, td in parts.items())
+    torch.testing.assert_close(batch_bc_loss(loss, batch), expected)
 
 
 def test_ewc_holds_important_parameters_nearer_the_anchor_than_finetune(tiny_suite, demo_cache, encoder):

@@ -22,10 +22,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import torch
 from tensordict import LazyStackedTensorDict
 from torch import nn
 
 from topic_rl.continual.trainer import (
+    LOSS_WEIGHT_KEY,
     BCConfig,
     BCTrainer,
     batch_bc_loss,
@@ -37,13 +39,18 @@ from topic_rl.continual.trainer import (
 class MixedSource:
     """Batches drawn from several sources (partitions, a replay memory), by fixed fractions.
 
-    Each source returns a task-balanced lazy stack; the result stacks all their tasks, so a
-    batch is ``[sum of tasks, per-task]`` as long as each source gets a multiple of its tasks.
+    Source ``k`` gives ``fractions[k]`` of the samples, balanced over its own tasks, and its
+    task sub-batches carry ``fractions[k]`` of the BC loss between them (``loss_weight``,
+    read by :func:`~topic_rl.continual.trainer.batch_bc_loss`): the loss follows the
+    fractions however many tasks each source holds. The batch is a lazy stack of every
+    source's task sub-batches, which may differ in size.
     """
 
     def __init__(self, sources: Sequence, fractions: Sequence[float]):
         if len(sources) != len(fractions) or not sources:
             raise ValueError("MixedSource needs one fraction per source")
+        if any(f <= 0 for f in fractions):
+            raise ValueError(f"MixedSource fractions must be positive, got {list(fractions)}")
         total = float(sum(fractions))
         self.sources, self.fractions = list(sources), [f / total for f in fractions]
 
@@ -51,9 +58,11 @@ class MixedSource:
         parts = []
         for source, frac in zip(self.sources, self.fractions):
             n = max(len(source.task_names), int(round(batch_size * frac)))
-            parts.extend(source.sample(n).tensordicts)
-        per_task = min(p.shape[0] for p in parts)
-        return LazyStackedTensorDict.lazy_stack([p[:per_task] for p in parts], dim=0)
+            tasks = source.sample(n).tensordicts
+            for td in tasks:
+                td.set(LOSS_WEIGHT_KEY, torch.full(td.batch_size, frac / len(tasks)))
+            parts.extend(tasks)
+        return LazyStackedTensorDict.lazy_stack(parts, dim=0)
 
 
 class Strategy:

@@ -2,7 +2,8 @@
 
 The stream keeps ``memory_per_task`` demos of every task of a closed session (the FSAIL
 protocol's one exemption, reported in every result); each incremental batch takes
-``replay_fraction`` of its samples from that memory, balanced over the stored tasks.
+``replay_fraction`` of its samples and of its BC loss from that memory, balanced over the
+stored tasks (``None``: every seen task weighs the same, memory and current alike).
 """
 
 from __future__ import annotations
@@ -15,21 +16,24 @@ class Replay(Strategy):
 
     name = "replay"
 
-    def __init__(self, policy, encoder, *, memory_per_task: int = 2, replay_fraction: float = 0.5,
-                 **kwargs):
+    def __init__(self, policy, encoder, *, memory_per_task: int = 2,
+                 replay_fraction: float | None = 0.5, **kwargs):
         super().__init__(policy, encoder, **kwargs)
         if memory_per_task < 1:
             raise ValueError(f"replay needs memory_per_task >= 1, got {memory_per_task}")
-        if not 0 < replay_fraction < 1:
-            raise ValueError(f"replay_fraction must be in (0, 1), got {replay_fraction}")
+        if replay_fraction is not None and not 0 < replay_fraction < 1:
+            raise ValueError(f"method.options.replay_fraction must be in (0, 1) or null (every seen "
+                             f"task weighs the same), got {replay_fraction}")
         self.memory_per_task = memory_per_task  # read by the stream: the declared memory
         self.replay_fraction = replay_fraction
 
     def training_source(self, session):
         if session.index == 0 or session.memory is None or not len(session.memory):
             return session.partition
-        return MixedSource([session.partition, session.memory],
-                           [1 - self.replay_fraction, self.replay_fraction])
+        sources = [session.partition, session.memory]
+        if self.replay_fraction is None:
+            return MixedSource(sources, [len(s.task_names) for s in sources])
+        return MixedSource(sources, [1 - self.replay_fraction, self.replay_fraction])
 
     def describe(self) -> dict:
         return {**super().describe(), "replay_fraction": self.replay_fraction}

@@ -71,10 +71,23 @@ def make_bc_loss(policy: nn.Module, loss_function: str = "l1") -> BCLoss:
     return loss
 
 
+LOSS_WEIGHT_KEY = "loss_weight"  # a task sub-batch's share of the BC loss (set by MixedSource)
+
+
+def task_batches(batch) -> list:
+    """A batch's task sub-batches (the parts of a lazy stack), or ``[batch]`` for a plain one."""
+    return list(batch.tensordicts) if hasattr(batch, "tensordicts") else [batch]
+
+
 def batch_bc_loss(loss: BCLoss, batch) -> torch.Tensor:
-    """Mean BC loss over a batch's task sub-batches (a lazy stack) or one plain batch."""
-    parts = batch.tensordicts if hasattr(batch, "tensordicts") else [batch]
-    return sum(loss(td)["loss_bc"] for td in parts) / len(parts)
+    """BC loss over a batch's task sub-batches: their mean or, where every sub-batch carries
+    ``loss_weight`` (one value per sample, constant within it), their weighted mean."""
+    parts = task_batches(batch)
+    losses = [loss(td)["loss_bc"] for td in parts]
+    if all(LOSS_WEIGHT_KEY in td.keys() for td in parts):
+        weights = [float(td[LOSS_WEIGHT_KEY][0]) for td in parts]
+        return sum(w * v for w, v in zip(weights, losses)) / sum(weights)
+    return sum(losses) / len(losses)
 
 
 def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool = False) -> None:
@@ -153,7 +166,7 @@ class BCTrainer:
             self.optim.step()
             self.sched.step()
             self.step += 1
-            samples += batch.numel()
+            samples += sum(td.numel() for td in task_batches(batch))  # parts may differ in size
             last = loss.item()
             rate = samples / (time.perf_counter() - t0)
             bar.update(1)

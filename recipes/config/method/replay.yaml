@@ -2,4 +2,4 @@
 name: replay
 options:
   memory_per_task: 2     # demos kept per earlier task (the FSAIL exemption; reported)
-  replay_fraction: 0.5   # share of each batch drawn from the memory
+  replay_fraction: 0.5   # share of each batch (samples and BC loss) from the memory; null: every seen task weighs the same

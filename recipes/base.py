@@ -31,6 +31,7 @@ def main(cfg: DictConfig) -> None:
     from topic_rl.continual.trainer import BCTrainer
     from topic_rl.data.buffers import build_session_buffers
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.io import atomic_write_text
     from topic_rl.modules.text import FrozenTextEncoder
 
     torch.set_num_threads(1)
@@ -63,7 +64,7 @@ def main(cfg: DictConfig) -> None:
     report = {"suite": suite.name, "seed": cfg.seed, "mean_success": mean, "tasks": per_task,
               "train": {**train_stats, "steps": trainer.step, "seconds": train_s},
               "eval_seconds": eval_s, "config": OmegaConf.to_container(cfg)}
-    (out / "results.json").write_text(json.dumps(report, indent=1))
+    atomic_write_text(out / "results.json", json.dumps(report, indent=1))
     if logger is not None:
         logger.log_scalar("eval/mean_success", mean, step=trainer.step)
         for k, v in per_task.items():

@@ -6,7 +6,9 @@
 Writes ``results.json`` (accuracy matrix, metrics, config, versions, wall times) and a
 checkpoint after every session to ``<out_root>/<method>/<shots>shot/seed<seed>``; a rerun
 resumes at the first unfinished session. The base session is trained once per (suite, seed,
-policy and base-training settings) in ``<out_root>/base/`` and shared by every method.
+policy and base-training settings, and ``base_tasks`` where set) in ``<out_root>/base/`` and
+shared by every method whose base session is the plain one (``Strategy.base_signature()``
+is ``None``; tsp/topic with ``base_prompts`` train and share their own).
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
     python recipes/grid.py suite=mini
     python recipes/grid.py suite=fsail15 seed=0,1,2 train.steps=8000 eval.repeats=5
 
-Every job is one :mod:`fsail` run; the base session is trained once per seed and shared.
+Every job is one :mod:`fsail` run; the base session is trained once per seed and shared
+(see :mod:`fsail` for which methods share it).
 When the multirun ends the report (``<out_root>/report``) is written and printed.
 """
 

@@ -1,5 +1,5 @@
 # Every method x shots x seed on a suite, then the comparison report (tables + plots).
-#   python recipes/grid.py suite=mini                       # the `make demo` grid
+#   python recipes/grid.py suite=mini                       # every method on mini (`make demo` uses --config-name demo)
 #   python recipes/grid.py suite=fsail15 'seed=0,1,2' train.steps=8000 hydra/launcher=...   # any Hydra launcher
 defaults:
   - fsail

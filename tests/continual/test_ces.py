@@ -85,3 +85,5 @@ def test_nearest_weights_mix_the_most_similar_nodes():
     assert torch.allclose(flat, torch.full((2,), 0.5), atol=0.01)
     with pytest.raises(ValueError, match="temperature must be positive"):
         graph.nearest_weights(probe, temperature=0.0)
+    with pytest.raises(ValueError, match=r"method.options.temperature\) must be positive"):
+        TaskRelationGraph("softmax", temperature=0.0)

@@ -5,7 +5,7 @@ import torch
 
 import topic_rl.data.generate as gen
 from topic_rl.data.generate import demo_entry, generate_task
-from topic_rl.data.store import load_demos, read_manifest
+from topic_rl.data.store import DemoCacheError, load_demos, read_manifest
 from topic_rl.envs import make_env
 
 
@@ -76,7 +76,7 @@ def test_resume_after_interrupted_generation(tmp_path, tiny_suite, monkeypatch):
     (half / "topic_rl_demos.json").unlink()
     entry = demo_entry(task, tmp_path)
     assert read_manifest(entry) is None  # nothing complete to read back
-    with pytest.raises(Exception, match="no complete demo entry"):
+    with pytest.raises(DemoCacheError, match="no complete demo entry"):
         load_demos(entry)
 
     monkeypatch.setattr(gen, "_plan_chunk", lambda *a: (calls.append(a[1].start), real_plan(*a))[1])

@@ -50,6 +50,14 @@ def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, d
     with pytest.raises(RunCheckpointError, match="another run configuration"):
         _run("replay", tiny_suite, demo_cache, encoder, tmp_path / "full")
 
+    # a damaged checkpoint (e.g. truncated by a full disk) is named, not read, and kept
+    bad = tmp_path / "bad" / "checkpoint.pt"
+    bad.parent.mkdir()
+    bad.write_bytes((tmp_path / "full" / "checkpoint.pt").read_bytes()[:1000])
+    with pytest.raises(RunCheckpointError, match=r"checkpoint.pt: unreadable run checkpoint .*delete it"):
+        _run("finetune", tiny_suite, demo_cache, encoder, bad.parent)
+    assert bad.stat().st_size == 1000
+
 
 def test_replay_resumes_after_a_kill_past_the_first_incremental_session(tiny_suite_path, demo_cache, encoder, tmp_path):
     from topic_rl.data.generate import demo_key
@@ -86,9 +94,14 @@ def test_replay_resumes_after_a_kill_past_the_first_incremental_session(tiny_sui
 def test_every_method_runs_and_shares_the_base_session(method, tiny_suite, demo_cache, encoder, tmp_path_factory):
     base = tmp_path_factory.getbasetemp() / "shared_base"
     out = tmp_path_factory.mktemp(method)
+    stored = (base / "policy.pt").read_bytes() if (base / "policy.pt").is_file() else None
     result = _run(method, tiny_suite, demo_cache, encoder, out, base_dir=base)
     assert (base / "policy.pt").is_file() and (base / "eval.json").is_file()
     saved = json.loads((out / "results.json").read_text())
+    # the first method to run trains the base; every later one loads it and leaves it as it was
+    assert ("shared_base" in saved["wall_times"][0]) == (stored is not None)
+    if stored is not None:
+        assert (base / "policy.pt").read_bytes() == stored
     assert saved["method"] == method and saved["complete"] and saved["tasks"] == ["PushCube", "PullCube", "PickCube"]
     assert saved["reference"] == (method == "joint")
     assert set(saved["metrics"]) >= {"average_acc", "per_session_acc", "forgetting", "bwt", "fwt"}

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -20,7 +22,7 @@ def test_base_recipe_writes_results(tmp_path, tiny_suite_path, demo_cache):
     report = json.loads((out / "results.json").read_text())
     assert set(report["tasks"]) == {"PushCube", "PullCube"}  # the tiny suite's base tasks
     assert report["train"]["steps"] == 5 and (out / "policy.pt").is_file()
-    assert 0.0 <= report["mean_success"] <= 1.0
+    assert report["mean_success"] == pytest.approx(sum(t["mean"] for t in report["tasks"].values()) / 2)
     assert all(0.0 <= t["train_seeds"] <= 1.0 for t in report["tasks"].values())
     assert report["config"]["train"]["action_norm"] is True
     assert "| **mean** |" in proc.stdout

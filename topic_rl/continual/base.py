@@ -84,7 +84,9 @@ class Strategy:
     def __init__(self, policy: nn.Module, encoder, *, base: BCConfig | None = None,
                  session: BCConfig | None = None, logger=None, **options):
         if options:
-            raise TypeError(f"{type(self).__name__} has no option(s) {sorted(options)}")
+            raise TypeError(f"{type(self).__name__} has no option(s) {sorted(options)}: its options are "
+                            f"the keyword arguments of {type(self).__module__}.{type(self).__name__} "
+                            f"(recipes/config/method/{self.name}.yaml lists them)")
         self.policy, self.encoder, self.logger = policy, encoder, logger
         self.base_cfg = base or BCConfig()
         self.session_cfg = session or BCConfig(steps=300, warmup_steps=20)

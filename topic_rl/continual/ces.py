@@ -10,8 +10,9 @@ softmax over the earlier nodes of cosine / ``temperature``). A new task
 
     W_hat_j = lambda1 * ( (1 / (j - 1)) * sum_{i<j} s_ij W_i + W_j ) + lambda2 * W_base
 
-over every earlier node, base tasks' nodes included (the paper's eq. 3; ``j - 1`` is the
-number of earlier nodes). The graph persists in checkpoints (:meth:`state_dict`).
+over every earlier node, base tasks' nodes included (the paper's eq. 3, nodes counted from 1,
+so ``j - 1`` is the number of earlier nodes; :meth:`TaskRelationGraph.merged_weights` counts
+nodes from 0 and divides by ``j``, the same number). The graph persists in checkpoints (:meth:`state_dict`).
 
 Example:
     >>> import torch
@@ -69,6 +70,8 @@ class TaskRelationGraph:
     def __init__(self, relation: str = "similarity", temperature: float = 0.1):
         if relation not in RELATIONS:
             raise ValueError(f"relation must be one of {RELATIONS}, got {relation!r}")
+        if not temperature > 0:  # softmax(cos / 0) is inf/nan weights
+            raise ValueError(f"temperature (method.options.temperature) must be positive, got {temperature}")
         self.relation, self.temperature = relation, temperature
         self.names: list[str] = []
         self.descriptors: list[torch.Tensor] = []

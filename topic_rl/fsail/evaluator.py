@@ -3,8 +3,10 @@
 ManiSkill's evaluation conventions: fixed evaluation seeds disjoint from the demo seeds (the
 suite's ``eval_seed`` range, repeat ``r`` using the ``r``-th block of ``eval_episodes``
 seeds), the task's episode limit, and an episode counts as a success if it succeeds at any
-step (ManiSkill ends an episode at its first success). Episodes run on ``num_workers``
-processes at once (TorchRL ``ParallelEnv``), the policy's forward pass batched across them.
+step (ManiSkill ends an episode at its first success). ``num_workers`` episodes run at once,
+on one process each (``backend="parallel"``, TorchRL ``ParallelEnv``) or side by side in this
+process (``"serial"``, ``SerialEnv``; the recipes' default on 2 cores), the policy's forward
+pass batched across them.
 
 Chunk execution (:class:`ChunkExecutor`): the policy predicts ``H`` actions; either the
 first ``steps_per_chunk`` of them are executed before the next query (receding horizon), or

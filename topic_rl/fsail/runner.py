@@ -38,7 +38,7 @@ CHECKPOINT = "checkpoint.pt"
 
 
 class RunCheckpointError(RuntimeError):
-    """A run checkpoint that belongs to another run configuration."""
+    """A run checkpoint or shared-base file this run cannot use: another configuration's, or unreadable."""
 
 
 def _eval_fingerprint(evaluator) -> dict:
@@ -50,12 +50,26 @@ def _eval_fingerprint(evaluator) -> dict:
     return {"eval": cfg, "suite": evaluator.suite.name, "suite_sha256": hashlib.sha256(text).hexdigest()[:16]}
 
 
+def _read(path: Path, what: str):
+    """``path`` (a torch file, or JSON for ``.json``), or a :class:`RunCheckpointError` naming it.
+
+    Files are written atomically, so an unreadable one was damaged or put there from outside.
+    """
+    try:
+        if path.suffix == ".json":
+            return json.loads(path.read_text())
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # truncated zip, foreign pickle, bad JSON: all the same to a user
+        raise RunCheckpointError(f"{path}: unreadable {what} ({type(err).__name__}: {err}); delete it "
+                                 f"to start this part over") from err
+
+
 def fingerprints_match(stored: dict, current: dict, suite_path: str | Path) -> bool:
     """``stored == current``; a fingerprint written before suites counted by content (its
     ``suite`` the file's path, no hash) matches when the file name and everything else agree."""
     if stored == current:
         return True
-    if "suite_sha256" in stored or "suite_sha256" not in current:
+    if not isinstance(stored, dict) or "suite_sha256" in stored or "suite_sha256" not in current:
         return False
     legacy = {k: v for k, v in current.items() if k != "suite_sha256"}
     legacy["suite"] = stored.get("suite")
@@ -92,8 +106,9 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
     start = 0
     ckpt_path = out_dir / CHECKPOINT
     if ckpt_path.is_file():
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if not fingerprints_match(state["fingerprint"], fingerprint, stream.suite.path):
+        state = _read(ckpt_path, "run checkpoint")
+        if not isinstance(state, dict) or not fingerprints_match(state.get("fingerprint"), fingerprint,
+                                                                 stream.suite.path):
             raise RunCheckpointError(
                 f"{ckpt_path}: written by another run configuration; use another output folder "
                 "or delete this one to start over")
@@ -112,7 +127,7 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         strategy.begin_session(session)
         base = Path(base_dir) if base_dir is not None and t == 0 else None
         if base is not None and (base / "policy.pt").is_file():
-            strategy.load_base_state(torch.load(base / "policy.pt", map_location="cpu", weights_only=False))
+            strategy.load_base_state(_read(base / "policy.pt", "shared base session"))
             train_stats = {"shared_base": str(base)}
         else:
             ckpt = (base / "train.pt") if base is not None else out_dir / f"session{t}_train.pt"
@@ -179,7 +194,7 @@ def _evaluate_session(strategy, evaluator, session, base: Path | None) -> dict:
     fingerprint = _eval_fingerprint(evaluator)
     cache = base / "eval.json" if base is not None and getattr(strategy, "shares_base_eval", True) else None
     if cache is not None and cache.is_file():
-        stored = json.loads(cache.read_text())
+        stored = _read(cache, "shared base evaluation")
         if fingerprints_match(stored["fingerprint"], fingerprint, evaluator.suite.path):
             return {k: torch.tensor(v) for k, v in stored["success"].items()}
     result = evaluator.evaluate(strategy.eval_policy(), session.seen_tasks)

@@ -8,7 +8,7 @@ options:
   lambda1: 0.2           # task-specific share (paper Table 5)
   lambda2: 0.8           # W_base share
   relation: similarity   # s_ij: similarity | distance | softmax
-  temperature: 0.1       # softmax relation only
+  temperature: 0.1       # softmax relation and new_task_init: graph only
   ces_normalize: false   # true: divide the merge by its coefficient sum (ours; the paper's is unnormalised)
   task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
   weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)

@@ -288,3 +288,16 @@ def test_bench_stage2_losses_cover_the_shared_merged_head_and_leave_prompts_unto
         assert set(row) == {"plain", "prompts", "fresh", "own", "shared"}  # one shared head after session 1
         assert row["plain"] != row["prompts"]  # a base trained with prompts depends on them
     assert all(torch.equal(a, b) for a, b in zip(prompts, strategy.prompts.table.slots))
+
+
+@pytest.mark.parametrize("method, options, message", [
+    ("sprompts", {"keys_per_session": 0}, "method.options.keys_per_session must be positive"),
+    ("ewc", {"fisher_batches": 0}, "method.options.fisher_batches must be positive"),
+    ("topic", {"stage2_steps": 0}, "method.options.stage2_steps must be positive"),
+    ("replay", {"replay_fraction": 1.0}, "method.options.replay_fraction must be in"),
+])
+def test_bad_options_are_refused_when_the_strategy_is_built(tiny_suite, encoder, method, options, message):
+    with pytest.raises(ValueError, match=message):
+        _strategy(method, tiny_suite, encoder, **options)
+    with pytest.raises(TypeError, match=rf"no option\(s\) \['lambda3'\].*recipes/config/method/{method}.yaml"):
+        _strategy(method, tiny_suite, encoder, lambda3=0.5)

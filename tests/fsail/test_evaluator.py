@@ -126,3 +126,12 @@ def test_a_policy_in_training_mode_acts_in_eval_mode_and_gets_its_modes_back(tin
     Evaluator(tiny_suite, EvalConfig(num_workers=1, progress=False)).run_episodes(policy, short, [10])
     assert policy.modes and set(policy.modes) == {(False, False)}
     assert policy.training and not policy.inner.training
+
+
+def test_eval_config_refuses_bad_values_before_anything_runs():
+    with pytest.raises(ValueError, match="eval.backend must be 'parallel' or 'serial', got 'threads'"):
+        EvalConfig(backend="threads")
+    with pytest.raises(ValueError, match="eval.episodes must be at least 1"):
+        EvalConfig(episodes=0)
+    with pytest.raises(ValueError, match="eval.steps_per_chunk must be at least 1"):
+        EvalConfig(steps_per_chunk=0)

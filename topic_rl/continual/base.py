@@ -36,6 +36,14 @@ from topic_rl.continual.trainer import (
 )
 
 
+def require_positive(**options) -> None:
+    """Refuse an option that must be a positive number, naming its config key (checked when a
+    strategy is built, not sessions later when it is first used); ``None`` passes."""
+    for key, value in options.items():
+        if value is not None and not value > 0:
+            raise ValueError(f"method.options.{key} must be positive, got {value}")
+
+
 class MixedSource:
     """Batches drawn from several sources (partitions, a replay memory), by fixed fractions.
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from topic_rl.continual.base import Strategy, bc_loss_fn, fisher_batches
+from topic_rl.continual.base import Strategy, bc_loss_fn, fisher_batches, require_positive
 from topic_rl.objectives.ewc import EWCLoss
 
 
@@ -21,6 +21,7 @@ class EWC(Strategy):
     def __init__(self, policy, encoder, *, ewc_weight: float = 1.0, fisher_batches: int = 16,
                  fisher_batch_size: int = 64, decay: float = 1.0, **kwargs):
         super().__init__(policy, encoder, **kwargs)
+        require_positive(fisher_batches=fisher_batches, fisher_batch_size=fisher_batch_size)
         self.fisher_batches, self.fisher_batch_size = fisher_batches, fisher_batch_size
         self.ewc = EWCLoss(dict(policy.named_parameters()), weight=ewc_weight, decay=decay)
 

@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
-from topic_rl.continual.base import Strategy
+from topic_rl.continual.base import Strategy, require_positive
 from topic_rl.modules.heads import masked_mean
 from topic_rl.modules.policy import ACTION_KEY, policy_width, with_prompts
 from topic_rl.modules.prompts import ConstantSlot, PromptTable
@@ -91,6 +91,7 @@ class SPrompts(Strategy):
     def __init__(self, policy, encoder, *, num_prompts: int = 5, keys_per_session: int = 5,
                  key_samples: int = 1024, **kwargs):
         super().__init__(policy, encoder, **kwargs)
+        require_positive(num_prompts=num_prompts, keys_per_session=keys_per_session, key_samples=key_samples)
         self.num_prompts, self.keys_per_session, self.key_samples = num_prompts, keys_per_session, key_samples
         width = policy_width(policy)
         self.prompts = PromptTable(num_prompts, width)

@@ -56,7 +56,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from topic_rl.continual.base import Strategy
+from topic_rl.continual.base import Strategy, require_positive
 from topic_rl.continual.ces import TaskRelationGraph
 from topic_rl.continual.trainer import BCTrainer
 from topic_rl.data.buffers import SessionPartition
@@ -111,6 +111,7 @@ class TSP(Strategy):
                  prompt_attention: str = "full", prompt_gate: bool = False, base_prompts: bool = False,
                  **kwargs):
         super().__init__(policy, encoder, **kwargs)
+        require_positive(num_prompts=num_prompts, stage2_steps=stage2_steps, descriptor_samples=descriptor_samples)
         width = policy_width(policy)
         self.num_prompts, self.projection = num_prompts, projection
         self.prompts = TaskSpecificPrompts(num_prompts, width, task_key=TASK_KEY, gated=prompt_gate)

@@ -55,6 +55,17 @@ class EvalConfig:
     video_episodes: int = 1
     progress: bool = True
 
+    def __post_init__(self):
+        # checked here, not when the first episode starts (after a whole training run)
+        if self.backend not in ("parallel", "serial"):
+            raise ValueError(f"eval.backend must be 'parallel' or 'serial', got {self.backend!r}")
+        for name in ("episodes", "repeats", "steps_per_chunk"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"eval.{name} must be at least 1 (or null: the suite's value), got {value}")
+        if self.num_workers < 1:
+            raise ValueError(f"eval.num_workers must be at least 1, got {self.num_workers}")
+
 
 class ChunkExecutor:
     """Turns ``[W, H, A]`` chunk predictions into one action per worker per step."""
@@ -141,8 +152,6 @@ class Evaluator:
     def _run_episodes(self, policy, task: TaskSpec, seeds: list[int]) -> torch.Tensor:
         workers = max(1, min(self.cfg.num_workers, len(seeds)))
         fns = worker_env_fns(task, self.suite, workers, seeds)
-        if self.cfg.backend not in ("parallel", "serial"):
-            raise ValueError(f"EvalConfig.backend must be 'parallel' or 'serial', got {self.cfg.backend!r}")
         serial = workers == 1 or self.cfg.backend == "serial"
         tic = time.perf_counter()
         # torchrl's batched envs (and the in-process worker envs) reset this process's torch

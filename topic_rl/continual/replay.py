@@ -36,4 +36,7 @@ class Replay(Strategy):
         return MixedSource(sources, [1 - self.replay_fraction, self.replay_fraction])
 
     def describe(self) -> dict:
-        return {**super().describe(), "replay_fraction": self.replay_fraction}
+        # in the run fingerprint: checkpoints of runs that weighed every seen task the same
+        # (before the fraction set the loss's share) lack it, so they refuse to resume
+        return {**super().describe(), "replay_fraction": self.replay_fraction,
+                "mixing": "samples_and_loss"}

@@ -1,11 +1,13 @@
 """Base session: train the multi-task policy on a suite's base tasks and evaluate it.
 
     python recipes/base.py suite=mini
-    python recipes/base.py suite=fsail15 train.steps=20000 eval.repeats=5
+    python recipes/base.py suite=fsail15 train.steps=20000 eval.repeats=5 hydra.run.dir=outputs/base/fsail15/s20000
 
 Writes ``results.json`` (per-task success per repeat, mean and std) and ``policy.pt`` to the
 run folder (``outputs/base/<suite>/seed<seed>``); a rerun resumes training from its
-checkpoint.
+checkpoint, which must have been written under the same suite, seed, policy and training
+settings (give a run with others its own ``hydra.run.dir``). Evaluation settings may differ:
+a rerun of a finished run with other ``eval.*`` only evaluates.
 """
 
 from __future__ import annotations
@@ -44,7 +46,10 @@ def main(cfg: DictConfig) -> None:
     logger = make_logger(cfg, out, f"base-{suite.name}-seed{cfg.seed}")
     bc = bc_config(cfg.train)
     t0 = time.time()
-    trainer = BCTrainer(policy, bc, logger=logger, checkpoint=out / "policy.pt")
+    # what else the checkpoint must match to be resumed (BC settings are checked anyway)
+    fingerprint = {"suite": suite.name, "seed": cfg.seed,
+                   "policy": OmegaConf.to_container(cfg.policy, resolve=True)}
+    trainer = BCTrainer(policy, bc, logger=logger, checkpoint=out / "policy.pt", fingerprint=fingerprint)
     train_stats = trainer.fit(base)
     train_s = time.time() - t0
 

@@ -1,6 +1,6 @@
 # Base session: train the multi-task policy on a suite's base tasks, then evaluate it.
 #   python recipes/base.py suite=mini
-#   python recipes/base.py suite=fsail15 train.steps=20000
+#   python recipes/base.py suite=fsail15 train.steps=20000 hydra.run.dir=outputs/base/fsail15/s20000
 suite: mini              # envs/<suite>.yaml
 seed: 0
 train_seed_episodes: 10   # also roll out from this many training-demo initial states (0: skip)

@@ -42,14 +42,90 @@ def test_bc_reduces_loss_and_checkpoint_reloads(encoder, demo_cache, tiny_suite,
     assert out["samples_per_s"] > 0 and ckpt.is_file()
 
     reloaded = _policy(encoder, tiny_suite, entries)
-    again = BCTrainer(reloaded, BCConfig(steps=150, progress=False), checkpoint=ckpt)
+    again = BCTrainer(reloaded, BCConfig(steps=150, batch_size=32, lr=1e-3, warmup_steps=10,
+                                         progress=False), checkpoint=ckpt)
     assert again.step == 150
     td = probe.tensordicts[0].clone()
     assert torch.equal(policy(td.clone())["action_chunk"], reloaded(td.clone())["action_chunk"])
+    assert again.fit(part) == out  # finished: the stored figures, no step retrained
+
+    # other BC settings (a longer schedule, another lr) or another fingerprint: refused, kept
+    for cfg, fp in [(BCConfig(steps=300, batch_size=32, lr=1e-3, warmup_steps=10), None),
+                    (BCConfig(steps=150, batch_size=32, lr=3e-4, warmup_steps=10), None),
+                    (BCConfig(steps=150, batch_size=32, lr=1e-3, warmup_steps=10), {"width": 64})]:
+        with pytest.raises(CheckpointError, match="written under other settings"):
+            BCTrainer(_policy(encoder, tiny_suite, entries), cfg, checkpoint=ckpt, fingerprint=fp)
+    assert ckpt.is_file()
 
     wider = _policy(encoder, tiny_suite, entries, width=48)
     with pytest.raises(CheckpointError, match="does not fit this policy"):
-        BCTrainer(wider, BCConfig(progress=False), checkpoint=ckpt)
+        BCTrainer(wider, BCConfig(steps=150, batch_size=32, lr=1e-3, warmup_steps=10),
+                  checkpoint=ckpt)
+
+
+def test_resumed_training_equals_an_uninterrupted_run(encoder, demo_cache, tiny_suite, tmp_path):
+    cfg = dict(steps=12, batch_size=16, lr=1e-3, warmup_steps=2, checkpoint_every=5, progress=False)
+
+    def run(steps_first: int | None):
+        buffers = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=3, root=demo_cache)
+        part = buffers.partition(0)
+        policy = _noisy_policy(encoder, tiny_suite, part)
+        ckpt = tmp_path / f"resume{steps_first}.pt"
+        if steps_first is not None:  # an interrupted run: killed one step after its checkpoint at 10
+            with pytest.raises(KeyboardInterrupt):
+                BCTrainer(policy, BCConfig(**cfg), checkpoint=ckpt).fit(_Stop(part, steps_first))
+            torch.manual_seed(123)  # a new process: nothing carried over but the checkpoint
+            buffers = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=3, root=demo_cache)
+            part = buffers.partition(0)
+            policy = _noisy_policy(encoder, tiny_suite, part)
+        trainer = BCTrainer(policy, BCConfig(**cfg), checkpoint=ckpt)
+        assert trainer.step == (0 if steps_first is None else 10)
+        trainer.fit(part)
+        return policy.state_dict()
+
+    whole, resumed = run(None), run(11)
+    assert whole.keys() == resumed.keys()
+    tensors = [k for k, v in whole.items() if isinstance(v, torch.Tensor)]
+    assert any(k.endswith("weight") for k in tensors)
+    assert all(torch.equal(whole[k], resumed[k]) for k in tensors), "a resumed run drew other batches"
+
+
+def _noisy_policy(encoder, suite, part):
+    torch.manual_seed(0)
+    policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=4, width=32,
+                         depth=1, obs_noise=0.1)  # noise: the resume must restore torch's RNG too
+    fit_normalization(policy, part, encoder, actions=True)
+    return policy
+
+
+class _Stop:
+    """A partition that raises after ``n`` batches: a run killed between two checkpoints."""
+
+    def __init__(self, part, n: int):
+        self.part, self.n, self.generator = part, n, part.generator
+
+    def sample(self, batch_size: int):
+        if self.n == 0:
+            raise KeyboardInterrupt
+        self.n -= 1
+        return self.part.sample(batch_size)
+
+
+def test_the_loss_follows_normalisation_loaded_after_it_was_built(encoder, demo_cache, tiny_suite):
+    buffers = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=0, root=demo_cache)
+    part = buffers.partition(0)
+    fitted = _policy(encoder, tiny_suite, ())
+    fit_normalization(fitted, part, encoder, actions=True)
+    blank = _policy(encoder, tiny_suite, ())  # no entries registered, identity statistics
+    trainer = BCTrainer(blank, BCConfig(progress=False))
+    stale = trainer.loss  # built before the tables are loaded
+    blank.load_state_dict(fitted.state_dict())
+    fitted.eval(), blank.eval()
+    batch = part.sample(8).tensordicts[0]
+    assert trainer.loss is not stale
+    reference = BCTrainer(fitted, BCConfig(progress=False)).loss
+    assert torch.equal(trainer.loss(batch.clone())["loss_bc"], reference(batch.clone())["loss_bc"])
+    assert trainer.loss is trainer.loss  # rebuilt only when a buffer changed
 
 
 def test_bc_on_two_pickcube_demos_succeeds_in_closed_loop(encoder, demo_cache, tiny_suite):

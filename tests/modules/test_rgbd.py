@@ -23,7 +23,12 @@ def test_rgbd_policy_on_a_real_observation(rgbd_obs):
     torch.manual_seed(0)
     policy = make_policy(["pick up the cube"], FrozenTextEncoder(), proprio, action_dim=7, horizon=4,
                          width=32, depth=1, cameras=cameras, image_size=(h, w), patch_size=32)
-    state_tokenizer(policy).fit_normalization([obs.exclude(*IMAGE_GROUPS)])
+    tokenizer = state_tokenizer(policy)
+    names = dict(tokenizer.names)
+    # the whole observation, camera data included: only proprioception is registered and fitted
+    tokenizer.register_observations([obs], FrozenTextEncoder())
+    assert tokenizer.names == names
+    assert sorted(tokenizer.fit_normalization([obs])) == sorted(names)
     batch = rgbd_obs.select("observation", "instruction").clone()
     out = policy(batch.clone())
     patches = len(cameras) * (h // 32) * (w // 32)
@@ -32,6 +37,11 @@ def test_rgbd_policy_on_a_real_observation(rgbd_obs):
     dark = batch.clone()
     dark["observation", "sensor_data", cameras[0], "rgb"].zero_()
     assert not torch.allclose(policy(dark)["action_chunk"], out["action_chunk"])
+
+
+def test_rgbd_tokenizer_passes_observation_noise_to_proprioception():
+    tok = RGBDTokenizer(16, ["base_camera"], (64, 64), patch_size=16, obs_noise=0.1)
+    assert tok.state.obs_noise == 0.1
 
 
 def test_rgbd_tokenizer_errors_name_the_camera():

@@ -3,9 +3,10 @@
 Batches come from :class:`~topic_rl.data.buffers.SessionPartition` (task-balanced lazy stacks
 ``[tasks, per_task]``). Tasks have different state entries, so the loss is the mean over the
 tasks' sub-batches, each a forward pass of its own. Checkpoints (atomic) hold the policy,
-the optimiser, the scheduler, the step and torch's RNG state; a run resumed from one goes on
-from that step with the same weights and optimiser state (batches are drawn by the replay
-buffers' own generator, which the checkpoint does not hold).
+the optimiser, the scheduler, the step, torch's RNG state and the state of the generators the
+batches are drawn from, so a run resumed from one trains exactly as an uninterrupted run
+would. A checkpoint written under other BC settings (or another ``fingerprint``, e.g. the
+policy's configuration) is refused rather than resumed under the new ones.
 
 Example:
     >>> from topic_rl.continual.trainer import BCConfig, BCTrainer  # doctest: +SKIP
@@ -107,6 +108,21 @@ def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool 
         action_head(policy).fit_action_normalization(torch.cat([td["action"] for td in parts]))
 
 
+def sampler_generators(source) -> list[torch.Generator]:
+    """The torch generators ``source`` draws its batches from (for a ``MixedSource``, those of
+    its sources), each once, in a fixed order: what a checkpoint must hold to resume its draws."""
+    found: list[torch.Generator] = []
+    for part in getattr(source, "sources", [source]):
+        gen = getattr(part, "generator", None)
+        if isinstance(gen, torch.Generator) and all(gen is not g for g in found):
+            found.append(gen)
+    return found
+
+
+# BCConfig fields that may change between a checkpoint and its resume: they do not change training
+RESUMABLE_CHANGES = ("checkpoint_every", "log_every", "progress")
+
+
 def warmup_cosine(warmup: int, total: int):
     def factor(step: int) -> float:
         if step < warmup:
@@ -125,16 +141,22 @@ class BCTrainer:
 
     ``penalties`` are extra ``LossModule``s (e.g. :class:`~topic_rl.objectives.EWCLoss`)
     whose ``loss_*`` entries are added to the BC loss; ``log_prefix`` names the logged
-    scalars (``train/...``, or ``session3/train/...``).
+    scalars (``train/...``, or ``session3/train/...``). ``fingerprint`` (JSON-like) is what
+    else the checkpoint must have been written under to be resumed, such as the policy's
+    configuration; the BC settings are always checked.
     """
 
     def __init__(self, policy: nn.Module, cfg: BCConfig, params=None, logger=None,
                  checkpoint: str | Path | None = None, penalties=(), log_prefix: str = "train",
-                 log_step_offset: int = 0):
+                 log_step_offset: int = 0, fingerprint: dict | None = None):
         self.policy, self.cfg, self.logger = policy, cfg, logger
+        self.fingerprint = fingerprint
+        self.stats: dict = {}  # the last fit's loss and throughput (kept in the checkpoint)
+        self._source = None  # what fit draws from: its generators' states go into the checkpoint
+        self._sampler_state: list | None = None  # loaded, applied when fit starts
         self.penalties = list(penalties)
         self.log_prefix, self.log_step_offset = log_prefix, log_step_offset
-        self.loss = make_bc_loss(policy, cfg.loss_function)
+        self._loss, self._loss_buffers = None, None
         params = [p for p in (params if params is not None else policy.parameters()) if p.requires_grad]
         self.optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.optim, warmup_cosine(cfg.warmup_steps, cfg.steps))
@@ -142,6 +164,17 @@ class BCTrainer:
         self.checkpoint = Path(checkpoint) if checkpoint else None
         if self.checkpoint is not None and self.checkpoint.is_file():
             self.load(self.checkpoint)
+
+    @property
+    def loss(self) -> BCLoss:
+        """The BC loss, rebuilt whenever a buffer of the policy was replaced (a loaded
+        checkpoint, a new task's state entries: the tokenizer's tables grow): torchrl's loss
+        keeps the buffers it was built with and swaps them in at every call."""
+        buffers = [(name, id(b)) for name, b in self.policy.named_buffers()]
+        if self._loss is None or buffers != self._loss_buffers:
+            self._loss = make_bc_loss(self.policy, self.cfg.loss_function)
+            self._loss_buffers = buffers
+        return self._loss
 
     def batch_loss(self, batch) -> torch.Tensor:
         loss = batch_bc_loss(self.loss, batch)
@@ -152,6 +185,18 @@ class BCTrainer:
 
     def fit(self, partition) -> dict:
         """Train until ``cfg.steps``; returns the last loss and the throughput."""
+        self._source = partition
+        if self._sampler_state is not None:
+            generators = sampler_generators(partition)
+            if len(generators) != len(self._sampler_state):
+                raise CheckpointError(
+                    f"{self.checkpoint}: holds {len(self._sampler_state)} sampler generator states, "
+                    f"this run draws from {len(generators)}: it was written for another data source")
+            for gen, state in zip(generators, self._sampler_state):
+                gen.set_state(state)
+            self._sampler_state = None
+        if self.step >= self.cfg.steps and self.stats:
+            return dict(self.stats)  # a finished checkpoint: its own figures, nothing retrained
         self.policy.train()
         bar = tqdm(total=self.cfg.steps, initial=self.step, desc="bc", disable=not self.cfg.progress)
         t0, samples, last = time.perf_counter(), 0, float("nan")
@@ -169,6 +214,7 @@ class BCTrainer:
             samples += sum(td.numel() for td in task_batches(batch))  # parts may differ in size
             last = loss.item()
             rate = samples / (time.perf_counter() - t0)
+            self.stats = {"loss": last, "samples_per_s": rate}
             bar.update(1)
             bar.set_postfix(loss=f"{last:.4f}", samples_s=f"{rate:.0f}")
             if self.logger is not None and self.step % self.cfg.log_every == 0:
@@ -180,21 +226,42 @@ class BCTrainer:
                 self.save(self.checkpoint)
         bar.close()
         self.policy.eval()
-        return {"loss": last, "samples_per_s": samples / max(time.perf_counter() - t0, 1e-9)}
+        return dict(self.stats) if self.stats else {"loss": last, "samples_per_s": 0.0}
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
+        generators = sampler_generators(self._source) if self._source is not None else []
         return {"policy": self.policy.state_dict(), "optim": self.optim.state_dict(),
                 "sched": self.sched.state_dict(), "step": self.step, "config": asdict(self.cfg),
-                "rng": torch.get_rng_state()}
+                "fingerprint": self.fingerprint, "rng": torch.get_rng_state(),
+                "sampler_rng": [g.get_state() for g in generators], "stats": dict(self.stats)}
 
     def save(self, path: str | Path) -> None:
         """Atomic: a checkpoint is either the old one or the new one, never half-written."""
         atomic_save(self.state_dict(), path)
 
+    def _refuse_other_settings(self, path, state: dict) -> None:
+        stored = state.get("config") or {}
+        changed = [f"train.{k}: {stored.get(k)!r} there, {v!r} here" for k, v in asdict(self.cfg).items()
+                   if k not in RESUMABLE_CHANGES and stored.get(k) != v]
+        if state.get("fingerprint") != self.fingerprint:
+            changed.append(f"fingerprint: {state.get('fingerprint')!r} there, {self.fingerprint!r} here")
+        if changed:
+            raise CheckpointError(
+                f"{path}: written under other settings ({'; '.join(changed)}); resuming it would "
+                "mix them (a longer run would also restart its learning-rate schedule mid-way): "
+                "give this run another folder (e.g. hydra.run.dir=...) or delete the checkpoint")
+
     def load(self, path: str | Path) -> None:
         try:
             state = torch.load(path, map_location="cpu", weights_only=False)
+        except (RuntimeError, EOFError, ValueError) as err:
+            raise CheckpointError(f"{path}: unreadable ({str(err).splitlines()[0]}); it may be "
+                                  "truncated: delete it to start over") from None
+        if not isinstance(state, dict):
+            raise CheckpointError(f"{path}: not a BC checkpoint; delete it or point to another")
+        self._refuse_other_settings(path, state)
+        try:
             self.policy.load_state_dict(state["policy"])
             self.optim.load_state_dict(state["optim"])
         except (RuntimeError, KeyError, ValueError, EOFError) as err:
@@ -205,3 +272,6 @@ class BCTrainer:
         self.sched.load_state_dict(state["sched"])
         self.step = int(state["step"])
         torch.set_rng_state(state["rng"])
+        # a checkpoint from before generator states were kept resumes with fresh draws, as then
+        self._sampler_state = list(state["sampler_rng"]) if "sampler_rng" in state else None
+        self.stats = dict(state.get("stats") or {})

@@ -83,6 +83,11 @@ class ReplayMemory:
     def task_names(self) -> tuple[str, ...]:
         return tuple(self._tasks)
 
+    @property
+    def generator(self) -> torch.Generator:
+        """The generator every stored task draws its batches from."""
+        return self._generator
+
     def reseed(self, generator: torch.Generator) -> None:
         """Draw the next batches from ``generator`` (the stream reseeds it every session)."""
         self._generator.set_state(generator.get_state())

@@ -61,7 +61,8 @@ def make_policy(
     observations, those cameras at ``image_size``); ``state_entries`` are then its
     proprioception entries."""
     if cameras:
-        tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim)
+        tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim,
+                                  obs_noise=obs_noise)
         tokenizer.state.register_names(state_entries, encoder)
     else:
         tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise)

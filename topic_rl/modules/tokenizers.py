@@ -100,6 +100,7 @@ class StateDictTokenizer(nn.Module):
         """Register the tokens of every entry in ``observations`` (a wide entry: its parts)."""
         names = set()
         for obs in observations:
+            obs = obs.exclude(*IMAGE_GROUPS)  # camera data is the RGB-D tokenizer's, not state
             for key in obs.keys(include_nested=True, leaves_only=True):
                 value = obs.get(key)
                 numel = value.reshape(*value.shape[:obs.batch_dims], -1).shape[-1]
@@ -115,6 +116,7 @@ class StateDictTokenizer(nn.Module):
         """
         values: dict[str, list[torch.Tensor]] = {}
         for obs in observations:
+            obs = obs.exclude(*IMAGE_GROUPS)
             for key in obs.keys(include_nested=True, leaves_only=True):
                 for name, v in self._tokens_of(key, obs.get(key), obs.batch_dims):
                     if name in self.names and not self.value_fitted[self.names[name]]:
@@ -188,6 +190,8 @@ class RGBDTokenizer(nn.Module):
         image_size: ``(H, W)`` of the cameras.
         patch_size: square patch side, dividing H and W.
         max_entry_dim: as :class:`StateDictTokenizer`, for the proprioception entries.
+        depth_scale: depth units to metres (ManiSkill: millimetres).
+        obs_noise: as :class:`StateDictTokenizer`, on the proprioception values.
 
     Example:
         >>> import torch
@@ -202,7 +206,7 @@ class RGBDTokenizer(nn.Module):
 
     def __init__(self, width: int, cameras: Sequence[str], image_size: tuple[int, int],
                  patch_size: int = 16, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
-                 depth_scale: float = 1e-3):
+                 depth_scale: float = 1e-3, obs_noise: float = 0.0):
         super().__init__()
         h, w = image_size
         if h % patch_size or w % patch_size:
@@ -213,7 +217,7 @@ class RGBDTokenizer(nn.Module):
         self.view = nn.Parameter(torch.zeros(len(self.cameras), width))
         nn.init.normal_(self.position, std=0.02)
         nn.init.normal_(self.view, std=0.02)
-        self.state = StateDictTokenizer(width, max_entry_dim, text_dim)
+        self.state = StateDictTokenizer(width, max_entry_dim, text_dim, obs_noise=obs_noise)
 
     def _camera_tokens(self, data: TensorDictBase, batch_dims: int) -> torch.Tensor:
         tokens = []

@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from utils import bc_config, make_base_policy, make_logger, make_suite  # noqa: E402
+from utils import base_fingerprint, bc_config, make_base_policy, make_logger, make_suite  # noqa: E402
 
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 
@@ -46,10 +46,8 @@ def main(cfg: DictConfig) -> None:
     logger = make_logger(cfg, out, f"base-{suite.name}-seed{cfg.seed}")
     bc = bc_config(cfg.train)
     t0 = time.time()
-    # what else the checkpoint must match to be resumed (BC settings are checked anyway)
-    fingerprint = {"suite": suite.name, "seed": cfg.seed,
-                   "policy": OmegaConf.to_container(cfg.policy, resolve=True)}
-    trainer = BCTrainer(policy, bc, logger=logger, checkpoint=out / "policy.pt", fingerprint=fingerprint)
+    trainer = BCTrainer(policy, bc, logger=logger, checkpoint=out / "policy.pt",
+                        fingerprint=base_fingerprint(cfg, suite))
     train_stats = trainer.fit(base)
     train_s = time.time() - t0
 

@@ -44,6 +44,15 @@ def make_base_policy(cfg, suite, partition, encoder):
     return policy
 
 
+def base_fingerprint(cfg, suite) -> dict:
+    """What a base-recipe checkpoint must have been written under to be resumed or read
+    (beside the BC settings, which the trainer checks itself)."""
+    from omegaconf import OmegaConf
+
+    return {"suite": suite.name, "seed": cfg.seed,
+            "policy": OmegaConf.to_container(cfg.policy, resolve=True)}
+
+
 def bc_config(section):
     """A :class:`~topic_rl.continual.trainer.BCConfig` from a config section."""
     from dataclasses import fields

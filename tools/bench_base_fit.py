@@ -1,0 +1,72 @@
+"""How well a base-session checkpoint fits its own training data, task by task.
+
+The BC loss (normalised action units, eval mode: no observation noise) of a finished or
+interrupted ``recipes/base.py`` run on ``--samples`` chunks drawn from each base task's
+training demos. A task whose loss stays high is underfit; a task that fits as well as the
+others and still fails in closed loop is limited by something else (compounding errors,
+precision the regression target averages away). Last line: JSON of the per-task losses.
+
+    python tools/bench_base_fit.py outputs/base/fsail15/defaults_s8000 [--samples 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+import topic_rl  # noqa: F401  (Vulkan before sapien)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("run", type=Path, help="a recipes/base.py run folder (with .hydra/ and policy.pt)")
+    parser.add_argument("--samples", type=int, default=2000, help="chunks per task")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    from omegaconf import OmegaConf
+    from utils import base_fingerprint, bc_config, make_base_policy, make_suite
+
+    from topic_rl.continual.trainer import BCTrainer
+    from topic_rl.data.buffers import build_session_buffers
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    config, ckpt = args.run / ".hydra" / "config.yaml", args.run / "policy.pt"
+    for path in (config, ckpt):
+        if not path.is_file():
+            sys.exit(f"{path}: missing; pass the folder of a recipes/base.py run")
+    torch.set_num_threads(1)
+    cfg = OmegaConf.load(config)
+    suite = make_suite(cfg.suite)
+    base = build_session_buffers(suite, shots=max(suite.shots), horizon=cfg.policy.horizon,
+                                 seed=cfg.seed).partition(0)
+    policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
+    # checkpoints written before the base recipe stored a fingerprint hold none
+    stored = torch.load(ckpt, map_location="cpu", weights_only=False)
+    fingerprint = base_fingerprint(cfg, suite) if stored.get("fingerprint") is not None else None
+    trainer = BCTrainer(policy, bc_config(cfg.train), checkpoint=ckpt, fingerprint=fingerprint)
+    policy.eval()
+    torch.manual_seed(args.seed)
+    losses = {}
+    with torch.no_grad():
+        for task in base.task_names:
+            buffer, total, n = base.task_buffer(task), 0.0, 0
+            while n < args.samples:
+                k = min(500, args.samples - n)
+                total += trainer.loss(buffer.sample(k))["loss_bc"].item() * k
+                n += k
+            losses[task] = total / n
+            print(f"{task:20s} {losses[task]:.4f}")
+    mean = sum(losses.values()) / len(losses)
+    print(f"{'mean':20s} {mean:.4f}   (step {trainer.step} of {trainer.cfg.steps})")
+    print(json.dumps({"run": str(args.run), "step": trainer.step, "mean_loss": mean,
+                      "task_loss": losses}))
+
+
+if __name__ == "__main__":
+    main()

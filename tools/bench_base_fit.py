@@ -27,7 +27,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("run", type=Path, help="a recipes/base.py run folder (with .hydra/ and policy.pt)")
     parser.add_argument("--samples", type=int, default=2000, help="chunks per task")
-    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     from omegaconf import OmegaConf
     from utils import base_fingerprint, bc_config, make_base_policy, make_suite
@@ -50,8 +49,7 @@ def main() -> None:
     stored = torch.load(ckpt, map_location="cpu", weights_only=False)
     fingerprint = base_fingerprint(cfg, suite) if stored.get("fingerprint") is not None else None
     trainer = BCTrainer(policy, bc_config(cfg.train), checkpoint=ckpt, fingerprint=fingerprint)
-    policy.eval()
-    torch.manual_seed(args.seed)
+    policy.eval()  # chunks are drawn by the buffers' generator, seeded by the run's seed
     losses = {}
     with torch.no_grad():
         for task in base.task_names:

@@ -1,6 +1,7 @@
 import pytest
 import torch
 
+from topic_rl.continual.base import MixedSource
 from topic_rl.continual.trainer import (
     BCConfig,
     BCTrainer,
@@ -57,6 +58,24 @@ def test_bc_reduces_loss_and_checkpoint_reloads(encoder, demo_cache, tiny_suite,
             BCTrainer(_policy(encoder, tiny_suite, entries), cfg, checkpoint=ckpt, fingerprint=fp)
     assert ckpt.is_file()
 
+    same = BCConfig(steps=150, batch_size=32, lr=1e-3, warmup_steps=10, progress=False)
+    # drawn from two generators, written with one: refused when training would start
+    other = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=1, root=demo_cache).partition(0)
+    mixed = MixedSource([part, other], [1, 1])
+    with pytest.raises(CheckpointError, match="1 sampler generator states, this run draws from 2"):
+        BCTrainer(_policy(encoder, tiny_suite, entries), same, checkpoint=ckpt).fit(mixed)
+    # a checkpoint from before fingerprints were kept: resumed, with a warning naming it
+    state = torch.load(ckpt, weights_only=False)
+    del state["fingerprint"]
+    old = tmp_path / "old.pt"
+    torch.save(state, old)
+    with pytest.warns(UserWarning, match="old.pt: written before checkpoints kept a fingerprint"):
+        assert BCTrainer(_policy(encoder, tiny_suite, entries), same, checkpoint=old,
+                         fingerprint={"width": 32}).step == 150
+    torch.save(policy.state_dict(), old)  # a policy's state dict is not a trainer checkpoint
+    with pytest.raises(CheckpointError, match="not a BC trainer checkpoint"):
+        BCTrainer(_policy(encoder, tiny_suite, entries), same, checkpoint=old)
+
     wider = _policy(encoder, tiny_suite, entries, width=48)
     with pytest.raises(CheckpointError, match="does not fit this policy"):
         BCTrainer(wider, BCConfig(steps=150, batch_size=32, lr=1e-3, warmup_steps=10),
@@ -74,7 +93,6 @@ def test_resumed_training_equals_an_uninterrupted_run(encoder, demo_cache, tiny_
         if steps_first is not None:  # an interrupted run: killed one step after its checkpoint at 10
             with pytest.raises(KeyboardInterrupt):
                 BCTrainer(policy, BCConfig(**cfg), checkpoint=ckpt).fit(_Stop(part, steps_first))
-            torch.manual_seed(123)  # a new process: nothing carried over but the checkpoint
             buffers = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=3, root=demo_cache)
             part = buffers.partition(0)
             policy = _noisy_policy(encoder, tiny_suite, part)

@@ -39,9 +39,20 @@ def test_rgbd_policy_on_a_real_observation(rgbd_obs):
     assert not torch.allclose(policy(dark)["action_chunk"], out["action_chunk"])
 
 
-def test_rgbd_tokenizer_passes_observation_noise_to_proprioception():
-    tok = RGBDTokenizer(16, ["base_camera"], (64, 64), patch_size=16, obs_noise=0.1)
-    assert tok.state.obs_noise == 0.1
+def test_rgbd_policy_adds_observation_noise_to_proprioception_in_training_only():
+    encoder = FrozenTextEncoder()
+    policy = make_policy(["pick up the cube"], encoder, [("agent", "qpos")], action_dim=7, horizon=4,
+                         width=16, depth=1, cameras=["base_camera"], image_size=(32, 32),
+                         patch_size=16, obs_noise=0.1)
+    tokenizer = state_tokenizer(policy)
+    assert tokenizer.obs_noise == 0.1
+    from tensordict import TensorDict
+
+    obs = TensorDict({"agent": {"qpos": torch.zeros(2, 9)}}, [2])
+    tokenizer.train()
+    assert not torch.equal(tokenizer(obs)[0], tokenizer(obs)[0])
+    tokenizer.eval()
+    assert torch.equal(tokenizer(obs)[0], tokenizer(obs)[0])
 
 
 def test_rgbd_tokenizer_errors_name_the_camera():

@@ -220,7 +220,7 @@ class TSP(Strategy):
         self._freeze_backbone()
         part = session.partition
         for task in session.new_tasks:  # stage 3, each new task on its own shots
-            view = SessionPartition(session.index, {task.name: part.task_buffer(task.name)})
+            view = SessionPartition(session.index, {task.name: part.task_buffer(task.name)}, part.generator)
             slot = self._new_task(task)
             init = self._graph_init(task, view) if self.new_task_init == "graph" else self.current
             self._train_task(task, slot, view, self.session_cfg, init, False, session.index)
@@ -232,7 +232,7 @@ class TSP(Strategy):
             self._freeze_backbone()
             part = session.partition
             for task in session.new_tasks:
-                view = SessionPartition(0, {task.name: part.task_buffer(task.name)})
+                view = SessionPartition(0, {task.name: part.task_buffer(task.name)}, part.generator)
                 slot = self.slots[task.name] if task.name in self.slots else self._new_task(task)
                 self._train_task(task, slot, view, self.stage2_cfg, self.w_base,
                                  self.projection != "avg", 0)

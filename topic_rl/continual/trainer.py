@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -156,7 +157,7 @@ class BCTrainer:
         self._sampler_state: list | None = None  # loaded, applied when fit starts
         self.penalties = list(penalties)
         self.log_prefix, self.log_step_offset = log_prefix, log_step_offset
-        self._loss, self._loss_buffers = None, None
+        self._loss, self._loss_buffers = None, []
         params = [p for p in (params if params is not None else policy.parameters()) if p.requires_grad]
         self.optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.optim, warmup_cosine(cfg.warmup_steps, cfg.steps))
@@ -170,8 +171,10 @@ class BCTrainer:
         """The BC loss, rebuilt whenever a buffer of the policy was replaced (a loaded
         checkpoint, a new task's state entries: the tokenizer's tables grow): torchrl's loss
         keeps the buffers it was built with and swaps them in at every call."""
-        buffers = [(name, id(b)) for name, b in self.policy.named_buffers()]
-        if self._loss is None or buffers != self._loss_buffers:
+        buffers = list(self.policy.named_buffers())
+        same = len(buffers) == len(self._loss_buffers) and all(
+            n == m and b is c for (n, b), (m, c) in zip(buffers, self._loss_buffers))
+        if self._loss is None or not same:
             self._loss = make_bc_loss(self.policy, self.cfg.loss_function)
             self._loss_buffers = buffers
         return self._loss
@@ -196,6 +199,7 @@ class BCTrainer:
                 gen.set_state(state)
             self._sampler_state = None
         if self.step >= self.cfg.steps and self.stats:
+            self.policy.eval()
             return dict(self.stats)  # a finished checkpoint: its own figures, nothing retrained
         self.policy.train()
         bar = tqdm(total=self.cfg.steps, initial=self.step, desc="bc", disable=not self.cfg.progress)
@@ -241,11 +245,15 @@ class BCTrainer:
         atomic_save(self.state_dict(), path)
 
     def _refuse_other_settings(self, path, state: dict) -> None:
-        stored = state.get("config") or {}
+        stored = state["config"]
         changed = [f"train.{k}: {stored.get(k)!r} there, {v!r} here" for k, v in asdict(self.cfg).items()
                    if k not in RESUMABLE_CHANGES and stored.get(k) != v]
-        if state.get("fingerprint") != self.fingerprint:
-            changed.append(f"fingerprint: {state.get('fingerprint')!r} there, {self.fingerprint!r} here")
+        if "fingerprint" not in state:
+            if self.fingerprint is not None:
+                warnings.warn(f"{path}: written before checkpoints kept a fingerprint; resuming it "
+                              f"without checking {sorted(self.fingerprint)}", stacklevel=3)
+        elif state["fingerprint"] != self.fingerprint:
+            changed.append(f"fingerprint: {state['fingerprint']!r} there, {self.fingerprint!r} here")
         if changed:
             raise CheckpointError(
                 f"{path}: written under other settings ({'; '.join(changed)}); resuming it would "
@@ -258,8 +266,9 @@ class BCTrainer:
         except (RuntimeError, EOFError, ValueError) as err:
             raise CheckpointError(f"{path}: unreadable ({str(err).splitlines()[0]}); it may be "
                                   "truncated: delete it to start over") from None
-        if not isinstance(state, dict):
-            raise CheckpointError(f"{path}: not a BC checkpoint; delete it or point to another")
+        if not isinstance(state, dict) or not {"config", "policy", "optim", "step"} <= state.keys():
+            raise CheckpointError(f"{path}: not a BC trainer checkpoint (a policy state dict?); "
+                                  "delete it or point to another")
         self._refuse_other_settings(path, state)
         try:
             self.policy.load_state_dict(state["policy"])

@@ -45,10 +45,8 @@ def main() -> None:
     base = build_session_buffers(suite, shots=max(suite.shots), horizon=cfg.policy.horizon,
                                  seed=cfg.seed).partition(0)
     policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
-    # checkpoints written before the base recipe stored a fingerprint hold none
-    stored = torch.load(ckpt, map_location="cpu", weights_only=False)
-    fingerprint = base_fingerprint(cfg, suite) if stored.get("fingerprint") is not None else None
-    trainer = BCTrainer(policy, bc_config(cfg.train), checkpoint=ckpt, fingerprint=fingerprint)
+    trainer = BCTrainer(policy, bc_config(cfg.train), checkpoint=ckpt,
+                        fingerprint=base_fingerprint(cfg, suite))
     policy.eval()  # chunks are drawn by the buffers' generator, seeded by the run's seed
     losses = {}
     with torch.no_grad():

@@ -53,6 +53,32 @@ def base_fingerprint(cfg, suite) -> dict:
             "policy": OmegaConf.to_container(cfg.policy, resolve=True)}
 
 
+def load_base_run(run: Path):
+    """A finished or interrupted ``recipes/base.py`` run folder, read back for analysis:
+    ``(cfg, suite, base partition, policy, trainer)``, the policy holding the checkpoint's
+    weights (the trainer refuses a checkpoint written under other settings)."""
+    import sys
+
+    from omegaconf import OmegaConf
+
+    from topic_rl.continual.trainer import BCTrainer
+    from topic_rl.data.buffers import build_session_buffers
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    config, ckpt = Path(run) / ".hydra" / "config.yaml", Path(run) / "policy.pt"
+    for path in (config, ckpt):
+        if not path.is_file():
+            sys.exit(f"{path}: missing; pass the folder of a recipes/base.py run")
+    cfg = OmegaConf.load(config)
+    suite = make_suite(cfg.suite)
+    base = build_session_buffers(suite, shots=max(suite.shots), horizon=cfg.policy.horizon,
+                                 seed=cfg.seed).partition(0)
+    policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
+    trainer = BCTrainer(policy, bc_config(cfg.train), checkpoint=ckpt,
+                        fingerprint=base_fingerprint(cfg, suite))
+    return cfg, suite, base, policy, trainer
+
+
 def bc_config(section):
     """A :class:`~topic_rl.continual.trainer.BCConfig` from a config section."""
     from dataclasses import fields

@@ -28,25 +28,10 @@ def main() -> None:
     parser.add_argument("run", type=Path, help="a recipes/base.py run folder (with .hydra/ and policy.pt)")
     parser.add_argument("--samples", type=int, default=2000, help="chunks per task")
     args = parser.parse_args()
-    from omegaconf import OmegaConf
-    from utils import base_fingerprint, bc_config, make_base_policy, make_suite
+    from utils import load_base_run
 
-    from topic_rl.continual.trainer import BCTrainer
-    from topic_rl.data.buffers import build_session_buffers
-    from topic_rl.modules.text import FrozenTextEncoder
-
-    config, ckpt = args.run / ".hydra" / "config.yaml", args.run / "policy.pt"
-    for path in (config, ckpt):
-        if not path.is_file():
-            sys.exit(f"{path}: missing; pass the folder of a recipes/base.py run")
     torch.set_num_threads(1)
-    cfg = OmegaConf.load(config)
-    suite = make_suite(cfg.suite)
-    base = build_session_buffers(suite, shots=max(suite.shots), horizon=cfg.policy.horizon,
-                                 seed=cfg.seed).partition(0)
-    policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
-    trainer = BCTrainer(policy, bc_config(cfg.train), checkpoint=ckpt,
-                        fingerprint=base_fingerprint(cfg, suite))
+    _, _, base, policy, trainer = load_base_run(args.run)
     policy.eval()  # chunks are drawn by the buffers' generator, seeded by the run's seed
     losses = {}
     with torch.no_grad():

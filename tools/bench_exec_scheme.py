@@ -1,0 +1,83 @@
+"""How a base-session checkpoint's success depends on the way its action chunks are executed.
+
+The policy predicts ``H`` actions per query. The recipes execute them with ACT's temporal
+ensemble (queried every step, ``ensemble_decay`` m weighting the predictions for the step by
+``exp(-m * i)``, i = 0 the oldest; m < 0 favours the newest) or with a receding horizon
+(``steps_per_chunk`` actions per query). This evaluates one checkpoint of a ``recipes/base.py``
+run under several schemes, on the same evaluation seeds (and, with ``--train-seeds``, from
+the initial states of its own training demos), without retraining. Last line: JSON of the
+success per scheme and task.
+
+    python tools/bench_exec_scheme.py outputs/base/fsail15/h16_s8000 \
+        --tasks PickCube PegInsertionSide --episodes 20 --schemes ens:0.01 ens:-0.2 rh:1 rh:4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+import topic_rl  # noqa: F401  (Vulkan before sapien)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+
+
+def parse_scheme(text: str) -> dict:
+    """``ens:<m>`` (temporal ensemble with decay m) or ``rh:<k>`` (k actions per query)."""
+    kind, _, value = text.partition(":")
+    try:
+        if kind == "ens":
+            return {"temporal_ensemble": True, "ensemble_decay": float(value)}
+        if kind == "rh":
+            return {"temporal_ensemble": False, "steps_per_chunk": int(value)}
+    except ValueError:
+        pass
+    raise SystemExit(f"--schemes: {text!r} is not ens:<decay> or rh:<steps per query>, e.g. ens:0.01 rh:4")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", type=Path, help="a recipes/base.py run folder (with .hydra/ and policy.pt)")
+    parser.add_argument("--tasks", nargs="+", default=None, help="base task names (default: all)")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task and scheme")
+    parser.add_argument("--train-seeds", type=int, default=0,
+                        help="also this many rollouts from the task's training-demo initial states")
+    parser.add_argument("--schemes", nargs="+", default=["ens:0.01", "rh:4"])
+    args = parser.parse_args()
+    schemes = {text: parse_scheme(text) for text in args.schemes}
+    from utils import load_base_run
+
+    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+
+    torch.set_num_threads(1)
+    cfg, suite, base, policy, trainer = load_base_run(args.run)
+    names = [t.name for t in suite.base_tasks]
+    for name in args.tasks or []:
+        if name not in names:
+            raise SystemExit(f"--tasks: {name!r} is not a base task of {suite.path}; choose from {names}")
+    tasks = [t for t in suite.base_tasks if args.tasks is None or t.name in args.tasks]
+    results: dict = {}
+    for text, scheme in schemes.items():
+        evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2,
+                                                backend="serial", progress=False, **scheme))
+        results[text] = {}
+        for task in tasks:
+            tic = time.perf_counter()
+            row = {"eval": evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()}
+            if args.train_seeds:
+                seeds = base.task_buffer(task.name).episode_seeds()[: args.train_seeds]
+                row["train_seeds"] = evaluator.run_episodes(policy, task, seeds).float().mean().item()
+            results[text][task.name] = row
+            print(f"{text:10s} {task.name:18s} " + " ".join(f"{k} {v:.2f}" for k, v in row.items())
+                  + f"  ({time.perf_counter() - tic:.0f} s)", flush=True)
+    print(json.dumps({"run": str(args.run), "step": trainer.step, "episodes": args.episodes,
+                      "train_seeds": args.train_seeds, "success": results}))
+
+
+if __name__ == "__main__":
+    main()

@@ -8,7 +8,7 @@ policy:
   width: 128
   depth: 3
   heads: 4
-  horizon: 8             # H: actions predicted per query
+  horizon: 16            # H: actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
   max_tokens: 16         # m: language tokens per instruction
   max_entry_dim: 32
   head_pool: mean        # mean | attention (learned token weights before the action MLP)
@@ -28,7 +28,7 @@ eval:
   repeats: null          # null: the suite's eval_repeats
   num_workers: 2
   steps_per_chunk: 4
-  temporal_ensemble: true   # measured better than 4-step receding horizon on mini (BENCHMARKS.md)
+  temporal_ensemble: true   # measured better than receding horizon on mini and fsail15 (BENCHMARKS.md)
   backend: serial        # measured faster than one process per env on 2 cores (BENCHMARKS.md)
   video_dir: null        # a folder: record the first episodes of each task as mp4
   video_episodes: 1

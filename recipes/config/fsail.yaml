@@ -15,7 +15,7 @@ policy:
   width: 128
   depth: 3
   heads: 4
-  horizon: 8
+  horizon: 16            # H: actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
   max_tokens: 16
   max_entry_dim: 32
   head_pool: mean        # mean | attention (learned token weights before the action MLP)

@@ -70,6 +70,15 @@ def load_base_run(run: Path):
         if not path.is_file():
             sys.exit(f"{path}: missing; pass the folder of a recipes/base.py run")
     cfg = OmegaConf.load(config)
+    # Hydra rewrites .hydra/config.yaml on every call, also one the trainer then refused: the
+    # checkpoint itself says what its weights were trained under
+    try:
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    except Exception:  # noqa: BLE001  (the trainer below names what is wrong with the file)
+        state = None
+    if isinstance(state, dict) and state.get("fingerprint"):
+        cfg.seed, cfg.policy = state["fingerprint"]["seed"], state["fingerprint"]["policy"]
+        cfg.train = {**OmegaConf.to_container(cfg.train), **state["config"]}
     suite = make_suite(cfg.suite)
     base = build_session_buffers(suite, shots=max(suite.shots), horizon=cfg.policy.horizon,
                                  seed=cfg.seed).partition(0)

@@ -4,8 +4,9 @@ The policy predicts ``H`` actions per query. The recipes execute them with ACT's
 ensemble (queried every step, ``ensemble_decay`` m weighting the predictions for the step by
 ``exp(-m * i)``, i = 0 the oldest; m < 0 favours the newest) or with a receding horizon
 (``steps_per_chunk`` actions per query). This evaluates one checkpoint of a ``recipes/base.py``
-run under several schemes, on the same evaluation seeds (and, with ``--train-seeds``, from
-the initial states of its own training demos), without retraining. Last line: JSON of the
+run under several schemes, on the same evaluation seeds (the first ``--episodes`` of the
+suite's evaluation seeds; and, with ``--train-seeds``, from the initial states of its own
+training demos), without retraining, on 2 workers in this process. Last line: JSON of the
 success per scheme and task.
 
     python tools/bench_exec_scheme.py outputs/base/fsail15/h16_s8000 \
@@ -40,12 +41,26 @@ def parse_scheme(text: str) -> dict:
     raise SystemExit(f"--schemes: {text!r} is not ens:<decay> or rh:<steps per query>, e.g. ens:0.01 rh:4")
 
 
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="a recipes/base.py run folder (with .hydra/ and policy.pt)")
     parser.add_argument("--tasks", nargs="+", default=None, help="base task names (default: all)")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task and scheme")
-    parser.add_argument("--train-seeds", type=int, default=0,
+    parser.add_argument("--episodes", type=positive_int, default=10, help="evaluation episodes per task and scheme")
+    parser.add_argument("--train-seeds", type=non_negative_int, default=0,
                         help="also this many rollouts from the task's training-demo initial states")
     parser.add_argument("--schemes", nargs="+", default=["ens:0.01", "rh:4"])
     args = parser.parse_args()
@@ -60,11 +75,18 @@ def main() -> None:
     for name in args.tasks or []:
         if name not in names:
             raise SystemExit(f"--tasks: {name!r} is not a base task of {suite.path}; choose from {names}")
+    horizon = cfg.policy.horizon
+    for text, scheme in schemes.items():  # checked now, not after the schemes before it ran
+        if not 1 <= scheme.get("steps_per_chunk", 1) <= horizon:
+            raise SystemExit(f"--schemes: {text!r} executes more actions per query than the "
+                             f"policy's horizon {horizon} (or fewer than 1)")
     tasks = [t for t in suite.base_tasks if args.tasks is None or t.name in args.tasks]
+    # the recipes' evaluation on 2 workers; the run's own eval settings play no part here
+    evaluators = {text: Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2,
+                                                    backend="serial", progress=False, **scheme))
+                  for text, scheme in schemes.items()}
     results: dict = {}
-    for text, scheme in schemes.items():
-        evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2,
-                                                backend="serial", progress=False, **scheme))
+    for text, evaluator in evaluators.items():
         results[text] = {}
         for task in tasks:
             tic = time.perf_counter()

@@ -1,5 +1,5 @@
 # `make demo`: the grid (every method x 1 and 5 shots, seed 0) on mini, sized to finish in
-# well under an hour on 2 CPU cores. The full settings are the grid's defaults (grid.yaml).
+# about an hour on 2 CPU cores (BENCHMARKS.md). The full settings are the grid's defaults (grid.yaml).
 #   python recipes/grid.py --config-name demo
 defaults:
   - grid

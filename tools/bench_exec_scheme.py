@@ -41,26 +41,22 @@ def parse_scheme(text: str) -> dict:
     raise SystemExit(f"--schemes: {text!r} is not ens:<decay> or rh:<steps per query>, e.g. ens:0.01 rh:4")
 
 
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
+def int_at_least(low: int):
+    """An argparse type: an integer of at least ``low``."""
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+    return parse
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="a recipes/base.py run folder (with .hydra/ and policy.pt)")
     parser.add_argument("--tasks", nargs="+", default=None, help="base task names (default: all)")
-    parser.add_argument("--episodes", type=positive_int, default=10, help="evaluation episodes per task and scheme")
-    parser.add_argument("--train-seeds", type=non_negative_int, default=0,
+    parser.add_argument("--episodes", type=int_at_least(1), default=10, help="evaluation episodes per task and scheme")
+    parser.add_argument("--train-seeds", type=int_at_least(0), default=0,
                         help="also this many rollouts from the task's training-demo initial states")
     parser.add_argument("--schemes", nargs="+", default=["ens:0.01", "rh:4"])
     args = parser.parse_args()

@@ -18,7 +18,10 @@ policy:
   horizon: 16            # H: actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
   max_tokens: 16
   max_entry_dim: 32
-  head_pool: mean        # mean | attention (learned token weights before the action MLP)
+  head_pool: mean        # mean | attention (learned token weights before the action head)
+  head: mlp              # mlp: deterministic chunk, L1 | diffusion: DDPM-trained, DDIM-sampled (train.loss_function unused)
+  diffusion_steps: 100   # diffusion head: noise levels in training
+  diffusion_sample_steps: 10   # diffusion head: DDIM steps per policy query
   obs_noise: 0.1         # std of training-time noise on normalised state values (measured: BENCHMARKS.md)
 train:                   # the base session (shared by every method with the same settings)
   steps: 3000

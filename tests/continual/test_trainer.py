@@ -82,20 +82,21 @@ def test_bc_reduces_loss_and_checkpoint_reloads(encoder, demo_cache, tiny_suite,
                   checkpoint=ckpt)
 
 
-def test_resumed_training_equals_an_uninterrupted_run(encoder, demo_cache, tiny_suite, tmp_path):
+@pytest.mark.parametrize("head", ["mlp", "diffusion"])  # diffusion: its noise draws resume too
+def test_resumed_training_equals_an_uninterrupted_run(encoder, demo_cache, tiny_suite, tmp_path, head):
     cfg = dict(steps=12, batch_size=16, lr=1e-3, warmup_steps=2, checkpoint_every=5, progress=False)
 
     def run(steps_first: int | None):
         buffers = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=3, root=demo_cache)
         part = buffers.partition(0)
-        policy = _noisy_policy(encoder, tiny_suite, part)
-        ckpt = tmp_path / f"resume{steps_first}.pt"
+        policy = _noisy_policy(encoder, tiny_suite, part, head)
+        ckpt = tmp_path / f"resume{steps_first}{head}.pt"
         if steps_first is not None:  # an interrupted run: killed one step after its checkpoint at 10
             with pytest.raises(KeyboardInterrupt):
                 BCTrainer(policy, BCConfig(**cfg), checkpoint=ckpt).fit(_Stop(part, steps_first))
             buffers = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=3, root=demo_cache)
             part = buffers.partition(0)
-            policy = _noisy_policy(encoder, tiny_suite, part)
+            policy = _noisy_policy(encoder, tiny_suite, part, head)
         trainer = BCTrainer(policy, BCConfig(**cfg), checkpoint=ckpt)
         assert trainer.step == (0 if steps_first is None else 10)
         trainer.fit(part)
@@ -108,10 +109,10 @@ def test_resumed_training_equals_an_uninterrupted_run(encoder, demo_cache, tiny_
     assert all(torch.equal(whole[k], resumed[k]) for k in tensors), "a resumed run drew other batches"
 
 
-def _noisy_policy(encoder, suite, part):
+def _noisy_policy(encoder, suite, part, head="mlp"):
     torch.manual_seed(0)
     policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=4, width=32,
-                         depth=1, obs_noise=0.1)  # noise: the resume must restore torch's RNG too
+                         depth=1, obs_noise=0.1, head=head, diffusion_sample_steps=2)  # noise: the resume must restore torch's RNG too
     fit_normalization(policy, part, encoder, actions=True)
     return policy
 

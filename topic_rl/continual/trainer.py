@@ -24,12 +24,14 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
 from torch import nn
-from torchrl.objectives import BCLoss
+from torchrl.objectives import BCLoss, DiffusionBCLoss, LossModule
 from tqdm import tqdm
 
 from topic_rl.io import atomic_save
-from topic_rl.modules.heads import ChunkActionHead
+from topic_rl.modules.heads import ChunkHead, DiffusionChunkHead
 from topic_rl.modules.policy import ACTION_KEY, action_head, state_tokenizer
 
 
@@ -56,7 +58,7 @@ class NormalizedActionLoss:
     counts by its spread in the training data, not by its raw range (the gripper's +-1
     would otherwise outweigh arm deltas of a few hundredths)."""
 
-    def __init__(self, head: ChunkActionHead, loss_function: str = "l1"):
+    def __init__(self, head: ChunkHead, loss_function: str = "l1"):
         if loss_function not in ELEMENTWISE_LOSSES:
             raise ValueError(f"loss_function must be one of {sorted(ELEMENTWISE_LOSSES)}, got {loss_function!r}")
         self.head, self.fn = head, ELEMENTWISE_LOSSES[loss_function]
@@ -66,8 +68,51 @@ class NormalizedActionLoss:
         return self.fn(pred / scale, target / scale, reduction="none")
 
 
-def make_bc_loss(policy: nn.Module, loss_function: str = "l1") -> BCLoss:
-    """torchrl's ``BCLoss`` on action chunks in normalised action units, padded steps excluded."""
+class DiffusionChunkLoss(LossModule):
+    """BC for a policy ending in a :class:`DiffusionChunkHead`: torchrl's ``DiffusionBCLoss``
+    (noise-prediction MSE at a random noise level per sample) on the demo chunk in the head's
+    normalised units, conditioned on the head's pooled features.
+
+    ``policy`` is a ``TensorDictSequential`` whose last module is the head (the plain policy
+    and every prompted variant are): the modules before it run as usual, with gradients, and
+    the head's ``in_keys`` give its condition. Padded chunk steps repeat the episode's last
+    action and count as targets (the denoiser must still produce a full chunk there). Writes
+    ``loss_bc``, as ``BCLoss`` does.
+
+    Example:
+        >>> loss = DiffusionChunkLoss(policy)  # doctest: +SKIP
+        >>> loss(batch)["loss_bc"].backward()  # doctest: +SKIP
+    """
+
+    def __init__(self, policy: TensorDictSequential):
+        super().__init__()
+        *front, head = policy.module
+        if not isinstance(head.module, DiffusionChunkHead):
+            raise ValueError(f"DiffusionChunkLoss needs a policy ending in a DiffusionChunkHead, "
+                             f"this one ends in {type(head.module).__name__}")
+        self.front = TensorDictSequential(*front)
+        self.head_in_keys = list(head.in_keys)
+        self.head = head.module
+        self.denoise = DiffusionBCLoss(self.head.actor)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = self.front(tensordict.clone(False))
+        cond = self.head.condition(*(td.get(k) for k in self.head_in_keys))
+        target = self.head.normalize(td.get(ACTION_KEY)).flatten(-2)
+        pair = TensorDict({"observation": cond, "action": target}, batch_size=cond.shape[:-1])
+        return TensorDict({"loss_bc": self.denoise(pair)["loss_diffusion_bc"]}, batch_size=[])
+
+
+def make_bc_loss(policy: nn.Module, loss_function: str = "l1") -> LossModule:
+    """The BC loss of ``policy``'s head: torchrl's ``BCLoss`` on action chunks in normalised
+    action units, padded steps excluded, for the deterministic head (``loss_function`` the
+    elementwise loss); :class:`DiffusionChunkLoss` for a diffusion head, whose loss is its
+    denoising MSE whatever ``loss_function`` says."""
+    if isinstance(action_head(policy), DiffusionChunkHead):
+        return DiffusionChunkLoss(policy)
     loss = BCLoss(policy, loss_function=NormalizedActionLoss(action_head(policy), loss_function))
     loss.set_keys(action=ACTION_KEY, pad_mask="action_is_pad")
     return loss
@@ -81,7 +126,7 @@ def task_batches(batch) -> list:
     return list(batch.tensordicts) if hasattr(batch, "tensordicts") else [batch]
 
 
-def batch_bc_loss(loss: BCLoss, batch) -> torch.Tensor:
+def batch_bc_loss(loss: LossModule, batch) -> torch.Tensor:
     """BC loss over a batch's task sub-batches: their mean or, where every sub-batch carries
     ``loss_weight`` (one value per sample, constant within it), their weighted mean."""
     parts = task_batches(batch)
@@ -167,7 +212,7 @@ class BCTrainer:
             self.load(self.checkpoint)
 
     @property
-    def loss(self) -> BCLoss:
+    def loss(self) -> LossModule:
         """The BC loss, rebuilt whenever a buffer of the policy was replaced (a loaded
         checkpoint, a new task's state entries: the tokenizer's tables grow): torchrl's loss
         keeps the buffers it was built with and swaps them in at every call."""

@@ -144,9 +144,12 @@ class Evaluator:
         """``success_once`` (bool ``[len(seeds)]``, in seed order) of the policy on ``seeds``.
 
         An ``nn.Module`` policy acts in eval mode (no training-time observation noise or
-        dropout) and gets its own modes back afterwards.
+        dropout) and gets its own modes back afterwards. A stochastic policy (a diffusion
+        head) draws from torch's RNG seeded by the first seed, so the same call gives the
+        same results; the caller's RNG state is restored afterwards.
         """
-        with eval_mode(policy):
+        with eval_mode(policy), torch.random.fork_rng():
+            torch.manual_seed(seeds[0] if seeds else 0)
             return self._run_episodes(policy, task, seeds)
 
     def _run_episodes(self, policy, task: TaskSpec, seeds: list[int]) -> torch.Tensor:
@@ -201,7 +204,7 @@ class Evaluator:
     def record_video(self, policy, task: TaskSpec, seed: int, path) -> bool:
         """Play one episode with rendering and write it as an mp4; returns its success.
 
-        The episode is the same one :meth:`run_episodes` plays for ``seed``.
+        The episode is the one :meth:`run_episodes` plays for ``seed`` alone.
         """
         import imageio.v2 as imageio
 
@@ -211,7 +214,8 @@ class Evaluator:
         executor = ChunkExecutor(1, self.cfg)
         frames, success = [], False
         try:
-            with eval_mode(policy):
+            with eval_mode(policy), torch.random.fork_rng():
+                torch.manual_seed(seed)  # as run_episodes([seed]) draws
                 td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
                 frames.append(env.render().numpy())
                 while True:

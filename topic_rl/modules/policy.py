@@ -27,7 +27,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
-from topic_rl.modules.heads import ChunkActionHead
+from topic_rl.modules.heads import HEADS, ChunkActionHead, ChunkHead, DiffusionChunkHead
 from topic_rl.modules.text import FrozenTextEncoder, InstructionTable
 from topic_rl.modules.tokenizers import LanguageProjection, RGBDTokenizer, StateDictTokenizer
 from topic_rl.modules.transformer import MultiViewTransformer
@@ -52,6 +52,9 @@ def make_policy(
     image_size: tuple[int, int] = (128, 128),
     patch_size: int = 16,
     head_pool: str = "mean",
+    head: str = "mlp",
+    diffusion_steps: int = 100,
+    diffusion_sample_steps: int = 10,
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -59,7 +62,19 @@ def make_policy(
 
     ``cameras`` switches the observation tokenizer to :class:`RGBDTokenizer` (``rgbd``
     observations, those cameras at ``image_size``); ``state_entries`` are then its
-    proprioception entries."""
+    proprioception entries.
+
+    ``head="mlp"`` is the deterministic :class:`ChunkActionHead`; ``"diffusion"`` the
+    :class:`DiffusionChunkHead` (``diffusion_steps`` noise levels in training,
+    ``diffusion_sample_steps`` DDIM steps per query)."""
+    if head not in HEADS:
+        raise ValueError(f"policy head must be one of {HEADS}, got {head!r}")
+    if head == "diffusion":
+        action_head_module = DiffusionChunkHead(width, horizon, action_dim, pool=head_pool,
+                                                train_steps=diffusion_steps,
+                                                sample_steps=diffusion_sample_steps)
+    else:
+        action_head_module = ChunkActionHead(width, horizon, action_dim, pool=head_pool)
     if cameras:
         tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim,
                                   obs_noise=obs_noise)
@@ -79,8 +94,7 @@ def make_policy(
                          out_keys=[("obs_tokens", "tokens"), ("obs_tokens", "mask")]),
         TensorDictModule(MultiViewTransformer(width, depth, heads), in_keys=mvte_in,
                          out_keys=[("features", "x"), ("features", "mask"), ("features", "prompts")]),
-        TensorDictModule(ChunkActionHead(width, horizon, action_dim, pool=head_pool),
-                         in_keys=[("features", "x"), ("features", "mask")], out_keys=[ACTION_KEY]),
+        TensorDictModule(action_head_module, in_keys=[("features", "x"), ("features", "mask")], out_keys=[ACTION_KEY]),
     )
 
 
@@ -136,13 +150,13 @@ def policy_weight_names(policy: TensorDictSequential, scope: str = "head") -> li
     return [n for n in names if n in chosen]
 
 
-def action_head(policy: nn.Module) -> ChunkActionHead:
-    """The first :class:`ChunkActionHead` in ``policy`` (every head of a policy shares its
-    action normalisation: later heads are copies of the base one)."""
+def action_head(policy: nn.Module) -> ChunkHead:
+    """The first action head (:class:`ChunkHead`) in ``policy`` (every head of a policy
+    shares its action normalisation: later heads are copies of the base one)."""
     for module in policy.modules():
-        if isinstance(module, ChunkActionHead):
+        if isinstance(module, ChunkHead):
             return module
-    raise ValueError("this policy has no ChunkActionHead")
+    raise ValueError("this policy has no action head (ChunkHead)")
 
 
 def weights_of(module: nn.Module, names: Iterable[str] | None = None) -> TensorDict:

@@ -143,7 +143,7 @@ class DiffusionChunkHead(ChunkHead):
 
     def __init__(self, width: int, horizon: int, action_dim: int, hidden: int = 512,
                  pool: str = "mean", train_steps: int = 100, sample_steps: int = 10,
-                 blocks: int = 3, clip_sample: float = 5.0):
+                 blocks: int = 3, clip_sample: float = 10.0):
         from torchrl.modules import DiffusionActor
 
         super().__init__(width, horizon, action_dim, pool)
@@ -174,7 +174,7 @@ class DiffusionChunkHead(ChunkHead):
         for i, t in enumerate(steps):
             eps = ddpm.score_network(torch.cat([x, cond, torch.full_like(x[..., :1], t)], -1))
             x0 = (x - (1 - alpha_bar[t]).sqrt() * eps) / alpha_bar[t].sqrt()
-            if self.clip_sample:  # early steps can predict far outside the data (in std units)
+            if self.clip_sample:  # early steps can predict far outside the data (in std units; demos reach 10)
                 x0 = x0.clamp(-self.clip_sample, self.clip_sample)
             prev = alpha_bar[steps[i + 1]] if i + 1 < len(steps) else alpha_bar.new_tensor(1.0)
             x = prev.sqrt() * x0 + (1 - prev).sqrt() * eps

@@ -111,6 +111,8 @@ def make_bc_loss(policy: nn.Module, loss_function: str = "l1") -> LossModule:
     action units, padded steps excluded, for the deterministic head (``loss_function`` the
     elementwise loss); :class:`DiffusionChunkLoss` for a diffusion head, whose loss is its
     denoising MSE whatever ``loss_function`` says."""
+    if loss_function not in ELEMENTWISE_LOSSES:
+        raise ValueError(f"loss_function must be one of {sorted(ELEMENTWISE_LOSSES)}, got {loss_function!r}")
     if isinstance(action_head(policy), DiffusionChunkHead):
         return DiffusionChunkLoss(policy)
     loss = BCLoss(policy, loss_function=NormalizedActionLoss(action_head(policy), loss_function))

@@ -145,10 +145,11 @@ class Evaluator:
 
         An ``nn.Module`` policy acts in eval mode (no training-time observation noise or
         dropout) and gets its own modes back afterwards. A stochastic policy (a diffusion
-        head) draws from torch's RNG seeded by the first seed, so the same call gives the
-        same results; the caller's RNG state is restored afterwards.
+        head) draws from torch's RNG seeded by the first seed, so the same call (same seeds,
+        workers and backend) gives the same results; the caller's CPU RNG state is restored
+        afterwards.
         """
-        with eval_mode(policy), torch.random.fork_rng():
+        with eval_mode(policy), torch.random.fork_rng(devices=[]):
             torch.manual_seed(seeds[0] if seeds else 0)
             return self._run_episodes(policy, task, seeds)
 
@@ -214,7 +215,7 @@ class Evaluator:
         executor = ChunkExecutor(1, self.cfg)
         frames, success = [], False
         try:
-            with eval_mode(policy), torch.random.fork_rng():
+            with eval_mode(policy), torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)  # as run_episodes([seed]) draws
                 td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
                 frames.append(env.render().numpy())

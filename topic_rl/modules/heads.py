@@ -132,8 +132,8 @@ class DiffusionChunkHead(ChunkHead):
     normalised flat chunk: :class:`~topic_rl.continual.trainer.DiffusionChunkLoss`); sampled
     with deterministic DDIM over ``sample_steps`` of those levels, from Gaussian noise (the
     global torch RNG: the evaluator seeds it per run). The linear beta schedule is DDPM's
-    1000-step one compressed to ``train_steps`` (``beta`` from ``0.1 / T`` to ``20 / T``),
-    so the last level is pure noise, as sampling assumes.
+    1000-step one compressed to ``train_steps`` (``beta`` from ``0.1 / T`` to ``20 / T``, so
+    ``T`` must exceed 20), so the last level is pure noise, as sampling assumes.
 
     Example:
         >>> head = DiffusionChunkHead(width=32, horizon=8, action_dim=7, sample_steps=4)
@@ -143,10 +143,13 @@ class DiffusionChunkHead(ChunkHead):
 
     def __init__(self, width: int, horizon: int, action_dim: int, hidden: int = 512,
                  pool: str = "mean", train_steps: int = 100, sample_steps: int = 10,
-                 blocks: int = 3, clip_sample: float = 10.0):
+                 blocks: int = 3, clip_sample: float = 20.0):
         from torchrl.modules import DiffusionActor
 
         super().__init__(width, horizon, action_dim, pool)
+        if train_steps <= 20:
+            raise ValueError(f"diffusion train_steps must be more than 20, got {train_steps}: the "
+                             "compressed schedule's last beta, 20 / train_steps, must stay under 1")
         if not 1 <= sample_steps <= train_steps:
             raise ValueError(f"diffusion sample_steps must be in [1, train_steps={train_steps}], got {sample_steps}")
         self.sample_steps, self.clip_sample = sample_steps, clip_sample
@@ -174,7 +177,7 @@ class DiffusionChunkHead(ChunkHead):
         for i, t in enumerate(steps):
             eps = ddpm.score_network(torch.cat([x, cond, torch.full_like(x[..., :1], t)], -1))
             x0 = (x - (1 - alpha_bar[t]).sqrt() * eps) / alpha_bar[t].sqrt()
-            if self.clip_sample:  # early steps can predict far outside the data (in std units; demos reach 10)
+            if self.clip_sample:  # early steps can predict far outside the data (std units of the base data: its demos reach 10)
                 x0 = x0.clamp(-self.clip_sample, self.clip_sample)
             prev = alpha_bar[steps[i + 1]] if i + 1 < len(steps) else alpha_bar.new_tensor(1.0)
             x = prev.sqrt() * x0 + (1 - prev).sqrt() * eps

@@ -69,12 +69,6 @@ def make_policy(
     ``diffusion_sample_steps`` DDIM steps per query)."""
     if head not in HEADS:
         raise ValueError(f"policy head must be one of {HEADS}, got {head!r}")
-    if head == "diffusion":
-        action_head_module = DiffusionChunkHead(width, horizon, action_dim, pool=head_pool,
-                                                train_steps=diffusion_steps,
-                                                sample_steps=diffusion_sample_steps)
-    else:
-        action_head_module = ChunkActionHead(width, horizon, action_dim, pool=head_pool)
     if cameras:
         tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim,
                                   obs_noise=obs_noise)
@@ -94,8 +88,19 @@ def make_policy(
                          out_keys=[("obs_tokens", "tokens"), ("obs_tokens", "mask")]),
         TensorDictModule(MultiViewTransformer(width, depth, heads), in_keys=mvte_in,
                          out_keys=[("features", "x"), ("features", "mask"), ("features", "prompts")]),
-        TensorDictModule(action_head_module, in_keys=[("features", "x"), ("features", "mask")], out_keys=[ACTION_KEY]),
+        # the head last: the modules before it draw their initial weights as they always did
+        TensorDictModule(_make_head(head, width, horizon, action_dim, head_pool, diffusion_steps,
+                                    diffusion_sample_steps),
+                         in_keys=[("features", "x"), ("features", "mask")], out_keys=[ACTION_KEY]),
     )
+
+
+def _make_head(head: str, width: int, horizon: int, action_dim: int, pool: str,
+               diffusion_steps: int, diffusion_sample_steps: int) -> ChunkHead:
+    if head == "diffusion":
+        return DiffusionChunkHead(width, horizon, action_dim, pool=pool, train_steps=diffusion_steps,
+                                  sample_steps=diffusion_sample_steps)
+    return ChunkActionHead(width, horizon, action_dim, pool=pool)
 
 
 def with_prompts(policy: TensorDictSequential, prompt_modules: Sequence[TensorDictModule],

@@ -135,3 +135,28 @@ def test_eval_config_refuses_bad_values_before_anything_runs():
         EvalConfig(episodes=0)
     with pytest.raises(ValueError, match="eval.steps_per_chunk must be at least 1"):
         EvalConfig(steps_per_chunk=0)
+
+
+def test_a_stochastic_policy_draws_the_same_actions_each_call_and_leaves_the_callers_rng(tiny_suite):
+    from dataclasses import replace
+
+    short = replace(tiny_suite.task("PushCube"), max_episode_steps=4)
+    drawn: list[torch.Tensor] = []
+
+    def noisy(td):  # a sampling head, as the diffusion head is
+        chunk = 0.1 * torch.randn(td.shape[0], 4, 7)
+        drawn.append(chunk)
+        return td.set("action_chunk", chunk)
+
+    evaluator = Evaluator(tiny_suite, EvalConfig(num_workers=2, backend="serial", temporal_ensemble=True,
+                                                 progress=False))  # a query every step
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    evaluator.run_episodes(noisy, short, [10, 11])
+    first, drawn[:] = list(drawn), []
+    assert torch.equal(torch.get_rng_state(), before)
+    evaluator.run_episodes(noisy, short, [10, 11])
+    assert len(first) == len(drawn) > 1 and all(torch.equal(a, b) for a, b in zip(first, drawn))
+    drawn.clear()
+    evaluator.run_episodes(noisy, short, [12, 13])  # other seeds: other draws
+    assert not torch.equal(first[0], drawn[0])

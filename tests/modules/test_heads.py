@@ -37,7 +37,11 @@ def test_diffusion_head_shapes_and_seeded_sampling():
     c = head(feats, mask)  # other noise: another sample
     assert a.shape == (6, 4, 3) and torch.equal(a, b) and not torch.allclose(a, c)
     with pytest.raises(ValueError, match="sample_steps must be in"):
-        DiffusionChunkHead(16, 4, 3, train_steps=10, sample_steps=20)
+        DiffusionChunkHead(16, 4, 3, train_steps=30, sample_steps=40)
+    with pytest.raises(ValueError, match="train_steps must be more than 20"):  # a beta of 1 or more
+        DiffusionChunkHead(16, 4, 3, train_steps=20, sample_steps=5)
+    alpha_bar = DiffusionChunkHead(16, 4, 3, train_steps=21).ddpm.alphas_cumprod
+    assert alpha_bar[0] > 0.99 and 0 < alpha_bar[-1] < 1e-3  # from clean to pure noise
 
 
 def test_timestep_embedding_tells_levels_apart():
@@ -95,3 +99,12 @@ def test_diffusion_policy_loss_trains_backbone_and_head_and_splits_r_w():
     assert policy.eval()(td.clone())["action_chunk"].shape == (5, 4, 7)
     with pytest.raises(ValueError, match="policy head must be one of"):
         make_policy(["x"], FrozenTextEncoder(), entries, action_dim=7, head="gmm")
+    with pytest.raises(ValueError, match="loss_function must be one of"):
+        make_bc_loss(policy, "huber")
+
+    # the head is built last: the same seed gives the same backbone whatever the head
+    torch.manual_seed(0)
+    plain = make_policy(["pick up the cube", "push the cube"], FrozenTextEncoder(), entries,
+                        action_dim=7, horizon=4, width=32, depth=1)
+    pairs = list(zip(backbone(plain).parameters(), backbone(policy).parameters()))
+    assert pairs and all(torch.equal(a, b) for a, b in pairs)

@@ -11,6 +11,8 @@ success per scheme and task.
 
     python tools/bench_exec_scheme.py outputs/base/fsail15/h16_s8000 \
         --tasks PickCube PegInsertionSide --episodes 20 --schemes ens:0.01 ens:-0.2 rh:1 rh:4
+
+A diffusion head's DDIM steps per query can be set with ``--sample-steps``.
 """
 
 from __future__ import annotations
@@ -59,6 +61,8 @@ def main() -> None:
     parser.add_argument("--train-seeds", type=int_at_least(0), default=0,
                         help="also this many rollouts from the task's training-demo initial states")
     parser.add_argument("--schemes", nargs="+", default=["ens:0.01", "rh:4"])
+    parser.add_argument("--sample-steps", type=int_at_least(1), default=None,
+                        help="a diffusion head: DDIM steps per query (default: the run's own)")
     args = parser.parse_args()
     schemes = {text: parse_scheme(text) for text in args.schemes}
     from utils import load_base_run
@@ -72,6 +76,17 @@ def main() -> None:
         if name not in names:
             raise SystemExit(f"--tasks: {name!r} is not a base task of {suite.path}; choose from {names}")
     horizon = cfg.policy.horizon
+    if args.sample_steps is not None:
+        from topic_rl.modules.heads import DiffusionChunkHead
+        from topic_rl.modules.policy import action_head
+
+        head = action_head(policy)
+        if not isinstance(head, DiffusionChunkHead):
+            raise SystemExit(f"--sample-steps: {args.run} has a {type(head).__name__}, not a diffusion head")
+        if args.sample_steps > head.ddpm.num_steps:
+            raise SystemExit(f"--sample-steps: {args.sample_steps} is more than the head's "
+                             f"{head.ddpm.num_steps} noise levels")
+        head.sample_steps = args.sample_steps
     for text, scheme in schemes.items():  # checked now, not after the schemes before it ran
         if not 1 <= scheme.get("steps_per_chunk", 1) <= horizon:
             raise SystemExit(f"--schemes: {text!r} executes more actions per query than the "
@@ -94,6 +109,7 @@ def main() -> None:
             print(f"{text:10s} {task.name:18s} " + " ".join(f"{k} {v:.2f}" for k, v in row.items())
                   + f"  ({time.perf_counter() - tic:.0f} s)", flush=True)
     print(json.dumps({"run": str(args.run), "step": trainer.step, "episodes": args.episodes,
+                      "sample_steps": args.sample_steps,
                       "train_seeds": args.train_seeds, "success": results}))
 
 

@@ -33,7 +33,8 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        max_entry_dim=cfg.policy.max_entry_dim, obs_noise=cfg.policy.get("obs_noise", 0.0),
                        head_pool=cfg.policy.get("head_pool", "mean"), head=cfg.policy.get("head", "mlp"),
                        diffusion_steps=cfg.policy.get("diffusion_steps", 100),
-                       diffusion_sample_steps=cfg.policy.get("diffusion_sample_steps", 10))
+                       diffusion_sample_steps=cfg.policy.get("diffusion_sample_steps", 10),
+                       dropout=cfg.policy.get("dropout", 0.0))
 
 
 def make_base_policy(cfg, suite, partition, encoder):

@@ -55,6 +55,7 @@ def make_policy(
     head: str = "mlp",
     diffusion_steps: int = 100,
     diffusion_sample_steps: int = 10,
+    dropout: float = 0.0,
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -66,7 +67,8 @@ def make_policy(
 
     ``head="mlp"`` is the deterministic :class:`ChunkActionHead`; ``"diffusion"`` the
     :class:`DiffusionChunkHead` (``diffusion_steps`` noise levels in training,
-    ``diffusion_sample_steps`` DDIM steps per query)."""
+    ``diffusion_sample_steps`` DDIM steps per query). ``dropout`` is the MVTE's dropout rate
+    (attention and feed-forward, training only)."""
     if head not in HEADS:
         raise ValueError(f"policy head must be one of {HEADS}, got {head!r}")
     if cameras:
@@ -86,7 +88,7 @@ def make_policy(
                          out_keys=[("language", "tokens"), ("language", "mask")]),
         TensorDictModule(tokenizer, in_keys=["observation"],
                          out_keys=[("obs_tokens", "tokens"), ("obs_tokens", "mask")]),
-        TensorDictModule(MultiViewTransformer(width, depth, heads), in_keys=mvte_in,
+        TensorDictModule(MultiViewTransformer(width, depth, heads, dropout=dropout), in_keys=mvte_in,
                          out_keys=[("features", "x"), ("features", "mask"), ("features", "prompts")]),
         # the head last: the modules before it draw their initial weights as they always did
         TensorDictModule(_make_head(head, width, horizon, action_dim, head_pool, diffusion_steps,

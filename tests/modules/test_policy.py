@@ -330,3 +330,20 @@ def test_per_task_weights_run_each_sample_with_its_tasks_weights(encoder):
     torch.testing.assert_close(out["action_chunk"], torch.cat([alone0, alone1]))
     assert not torch.allclose(alone1, policy(batch[3:].clone())["action_chunk"])  # w1 acted, not the policy's own
     assert all(torch.equal(p, own.flatten_keys(".")[n]) for n, p in policy.named_parameters())  # swapped back
+
+
+def test_dropout_draws_only_in_training_and_keeps_the_initial_weights(encoder):
+    torch.manual_seed(0)
+    plain = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2, heads=4)
+    torch.manual_seed(0)
+    dropped = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2,
+                          heads=4, dropout=0.5)
+    for (name, a), b in zip(plain.named_parameters(), dropped.parameters()):
+        assert torch.equal(a, b), name
+    batch = _batch(1)
+    dropped.train()
+    first, second = dropped(batch.clone())["action_chunk"], dropped(batch.clone())["action_chunk"]
+    assert not torch.allclose(first, second)
+    dropped.eval()
+    with torch.no_grad():
+        assert torch.equal(dropped(batch.clone())["action_chunk"], plain.eval()(batch.clone())["action_chunk"])

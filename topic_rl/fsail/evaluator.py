@@ -146,11 +146,10 @@ class Evaluator:
         An ``nn.Module`` policy acts in eval mode (no training-time observation noise or
         dropout) and gets its own modes back afterwards. A stochastic policy (a diffusion
         head) draws from torch's RNG seeded by the first seed, so the same call (same seeds,
-        workers and backend) gives the same results; the caller's CPU RNG state is restored
+        workers and backend) gives the same results; the caller's RNG states are restored
         afterwards.
         """
-        with eval_mode(policy), torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seeds[0] if seeds else 0)
+        with eval_mode(policy), seeded_draws(policy, seeds[0] if seeds else 0):
             return self._run_episodes(policy, task, seeds)
 
     def _run_episodes(self, policy, task: TaskSpec, seeds: list[int]) -> torch.Tensor:
@@ -215,8 +214,7 @@ class Evaluator:
         executor = ChunkExecutor(1, self.cfg)
         frames, success = [], False
         try:
-            with eval_mode(policy), torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)  # as run_episodes([seed]) draws
+            with eval_mode(policy), seeded_draws(policy, seed):  # as run_episodes([seed]) draws
                 td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
                 frames.append(env.render().numpy())
                 while True:
@@ -267,6 +265,20 @@ def eval_mode(policy):
     finally:
         for module, training in modes:
             module.training = training
+
+
+@contextlib.contextmanager
+def seeded_draws(policy, seed: int):
+    """Seed the RNGs ``policy`` draws from (the CPU one, and each CUDA device holding its
+    parameters) with ``seed``; every state touched is restored afterwards. Other devices are
+    left alone (``torch.manual_seed`` would seed every CUDA device and restore none)."""
+    params = policy.parameters() if isinstance(policy, nn.Module) else ()
+    cuda = sorted({p.device.index or 0 for p in params if p.device.type == "cuda"})
+    with torch.random.fork_rng(devices=cuda):
+        torch.default_generator.manual_seed(seed)
+        for index in cuda:
+            torch.cuda.default_generators[index].manual_seed(seed)
+        yield
 
 
 def _carry(td: TensorDictBase, nxt: TensorDictBase, active: torch.Tensor) -> TensorDictBase:

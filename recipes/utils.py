@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import torch
@@ -42,8 +43,13 @@ def make_base_policy(cfg, suite, partition, encoder):
     normalisation fitted on ``partition``."""
     from topic_rl.continual.trainer import fit_normalization
 
+    action_norm = bc_config(cfg.train).action_norm
+    if cfg.policy.get("head", "mlp") == "diffusion" and not action_norm:
+        warnings.warn("policy.head=diffusion with train.action_norm=false: the diffusion head then "
+                      "works in raw action units, which its noise schedule and sample clip (in units "
+                      "of unit-std actions) are not made for; set train.action_norm=true", stacklevel=2)
     policy = make_cfg_policy(cfg, suite, encoder)
-    fit_normalization(policy, partition, encoder, actions=bc_config(cfg.train).action_norm)
+    fit_normalization(policy, partition, encoder, actions=action_norm)
     return policy
 
 

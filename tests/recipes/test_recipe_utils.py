@@ -1,6 +1,7 @@
 import sys
 from pathlib import Path
 
+import torch
 from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "recipes"))
@@ -14,3 +15,20 @@ def test_config_hash_takes_configs_and_plain_values_alike():
     signature = {"base_prompts": True, "num_prompts": 5}
     assert config_hash(cfg, 0, signature) != config_hash(cfg, 0)  # a method's own base gets its own folder
     assert config_hash(cfg, 0, signature) != config_hash(cfg, 0, {**signature, "num_prompts": 3})
+
+
+def test_a_diffusion_head_without_action_normalisation_is_warned_about(demo_cache, tiny_suite):
+    import pytest
+    from utils import make_base_policy
+
+    from topic_rl.data.buffers import build_session_buffers
+    from topic_rl.modules.policy import action_head
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    cfg = OmegaConf.load(Path(__file__).resolve().parents[2] / "recipes" / "config" / "base.yaml")
+    cfg.policy.update(width=16, depth=1, horizon=4, head="diffusion")
+    cfg.train.action_norm = False
+    partition = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=0, root=demo_cache).partition(0)
+    with pytest.warns(UserWarning, match="train.action_norm=true"):
+        policy = make_base_policy(cfg, tiny_suite, partition, FrozenTextEncoder())
+    assert torch.equal(action_head(policy).action_scale, torch.ones(7))  # left unfitted, as asked

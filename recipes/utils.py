@@ -35,7 +35,8 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        head_pool=cfg.policy.get("head_pool", "mean"), head=cfg.policy.get("head", "mlp"),
                        diffusion_steps=cfg.policy.get("diffusion_steps", 100),
                        diffusion_sample_steps=cfg.policy.get("diffusion_sample_steps", 10),
-                       dropout=cfg.policy.get("dropout", 0.0))
+                       dropout=cfg.policy.get("dropout", 0.0),
+                       state_value_mixing=cfg.policy.get("state_value_mixing", "add"))
 
 
 def make_base_policy(cfg, suite, partition, encoder):

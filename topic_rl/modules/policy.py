@@ -56,6 +56,7 @@ def make_policy(
     diffusion_steps: int = 100,
     diffusion_sample_steps: int = 10,
     dropout: float = 0.0,
+    state_value_mixing: str = "add",
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -68,15 +69,17 @@ def make_policy(
     ``head="mlp"`` is the deterministic :class:`ChunkActionHead`; ``"diffusion"`` the
     :class:`DiffusionChunkHead` (``diffusion_steps`` noise levels in training,
     ``diffusion_sample_steps`` DDIM steps per query). ``dropout`` is the MVTE's dropout rate
-    (attention and feed-forward, training only)."""
+    (attention and feed-forward, training only). ``state_value_mixing`` is the state
+    tokenizer's ``value_mixing`` (``"add"`` or ``"film"``, :class:`StateDictTokenizer`)."""
     if head not in HEADS:
         raise ValueError(f"policy head must be one of {HEADS}, got {head!r}")
     if cameras:
         tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim,
-                                  obs_noise=obs_noise)
+                                  obs_noise=obs_noise, value_mixing=state_value_mixing)
         tokenizer.state.register_names(state_entries, encoder)
     else:
-        tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise)
+        tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise,
+                                       value_mixing=state_value_mixing)
         tokenizer.register_names(state_entries, encoder)
     mvte_in = [("language", "tokens"), ("language", "mask"), ("obs_tokens", "tokens"),
                ("obs_tokens", "mask")] + ([prompt_key] if prompt_key is not None else [])

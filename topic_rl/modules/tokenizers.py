@@ -6,6 +6,9 @@
   get meaningful tokens with no new parameters (register their names first). An entry wider
   than ``max_entry_dim`` (DrawSVG's 81 stroke-vertex numbers) becomes several tokens,
   one per ``max_entry_dim`` numbers, named ``"<entry> part 1"``, ``"<entry> part 2"``, ...
+  With ``value_mixing="film"`` the value projection is also scaled per channel by a
+  projection of the name embedding, so entries of the same width (a goal position and a
+  tcp-to-object vector) need not share one subspace; still no parameter per entry.
 - :class:`RGBDTokenizer` (the GPU path): patch tokens per camera plus a view embedding,
   plus proprioception tokens from a :class:`StateDictTokenizer`.
 - :class:`LanguageProjection`: frozen instruction token embeddings -> width C.
@@ -34,6 +37,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 TEXT_DIM = 384  # all-MiniLM-L6-v2
+VALUE_MIXING = ("add", "film")
 
 
 def entry_name(key: tuple[str, ...] | str) -> str:
@@ -61,15 +65,25 @@ class StateDictTokenizer(nn.Module):
         text_dim: width of the frozen name embeddings.
         obs_noise: std of Gaussian noise added to the normalised values in training mode
             only (a regulariser against compounding errors in closed loop); 0 disables it.
+        value_mixing: ``"add"``: token = value_proj(value) + name_proj(name); ``"film"``:
+            token = value_proj(value) * (1 + name_scale(name)) + name_proj(name), the scale
+            starting at zero (the same tokens as ``"add"`` at initialisation).
     """
 
     def __init__(self, width: int, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
-                 obs_noise: float = 0.0):
+                 obs_noise: float = 0.0, value_mixing: str = "add"):
         super().__init__()
+        if value_mixing not in VALUE_MIXING:
+            raise ValueError(f"value_mixing must be one of {VALUE_MIXING}, got {value_mixing!r}")
         self.max_entry_dim = max_entry_dim
         self.obs_noise = obs_noise
         self.value_proj = nn.Linear(max_entry_dim, width)
         self.name_proj = nn.Linear(text_dim, width)
+        self.name_scale = None
+        if value_mixing == "film":
+            self.name_scale = nn.Linear(text_dim, width)
+            nn.init.zeros_(self.name_scale.weight)
+            nn.init.zeros_(self.name_scale.bias)
         self.names: dict[str, int] = {}
         self.register_buffer("name_table", torch.zeros(0, text_dim))
         # per-entry value normalisation (zero mean, unit std), fitted once per entry name
@@ -167,7 +181,10 @@ class StateDictTokenizer(nn.Module):
         if self.training and self.obs_noise > 0:
             values = values + self.obs_noise * torch.randn_like(values)
         names = self.name_table[index]
-        tokens = self.value_proj(values) + self.name_proj(names)
+        projected = self.value_proj(values)
+        if self.name_scale is not None:
+            projected = projected * (1 + self.name_scale(names))
+        tokens = projected + self.name_proj(names)
         mask = torch.ones(tokens.shape[:-1], dtype=torch.bool, device=tokens.device)
         return tokens, mask
 
@@ -206,7 +223,7 @@ class RGBDTokenizer(nn.Module):
 
     def __init__(self, width: int, cameras: Sequence[str], image_size: tuple[int, int],
                  patch_size: int = 16, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
-                 depth_scale: float = 1e-3, obs_noise: float = 0.0):
+                 depth_scale: float = 1e-3, obs_noise: float = 0.0, value_mixing: str = "add"):
         super().__init__()
         h, w = image_size
         if h % patch_size or w % patch_size:
@@ -217,7 +234,8 @@ class RGBDTokenizer(nn.Module):
         self.view = nn.Parameter(torch.zeros(len(self.cameras), width))
         nn.init.normal_(self.position, std=0.02)
         nn.init.normal_(self.view, std=0.02)
-        self.state = StateDictTokenizer(width, max_entry_dim, text_dim, obs_noise=obs_noise)
+        self.state = StateDictTokenizer(width, max_entry_dim, text_dim, obs_noise=obs_noise,
+                                        value_mixing=value_mixing)
 
     def _camera_tokens(self, data: TensorDictBase, batch_dims: int) -> torch.Tensor:
         tokens = []

@@ -105,6 +105,19 @@ def test_record_video_of_a_scripted_replay(demo_cache, tiny_suite, tmp_path):
     assert len(frames) > 5 and frames[0].ndim == 3 and frames[0].std() > 1
 
 
+def test_play_episode_shows_every_state_of_the_episode(demo_cache, tiny_suite):
+    task = tiny_suite.task("PickCube")
+    demos = load_demos(demo_entry(task, demo_cache))
+    seed = int(demos["seed"][0])
+    evaluator = Evaluator(tiny_suite, EvalConfig(num_workers=1, progress=False))
+    seen = []
+    success = evaluator.play_episode(ScriptedReplay(demos, task.max_episode_steps, 7), task, seed,
+                                     lambda td, env: seen.append(td.clone()))
+    assert success and bool(seen[-1]["done"]) and not any(bool(td.get("done", False)) for td in seen[:-1])
+    assert len(seen) >= 2 and "observation" in seen[0].keys()
+    assert any(bool(td["success"]) for td in seen[1:])
+
+
 def test_a_policy_in_training_mode_acts_in_eval_mode_and_gets_its_modes_back(tiny_suite):
     # a policy loaded from a checkpoint is in training mode (torch's default): its rollouts must
     # not carry training-time observation noise

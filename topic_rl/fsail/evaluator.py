@@ -201,6 +201,37 @@ class Evaluator:
             torch.set_num_threads(threads)
         return results
 
+    def play_episode(self, policy, task: TaskSpec, seed: int, on_step=None,
+                     render: bool = False) -> bool:
+        """Play the episode :meth:`run_episodes` plays for ``seed`` alone, in this process,
+        calling ``on_step(td, env)`` on the reset state and on every step's ``next``
+        TensorDict (``render``: the env renders, ``env.render()`` gives the frame); returns
+        its success."""
+        from topic_rl.envs.factory import make_env
+
+        env = make_env(task, self.suite, render_mode="rgb_array" if render else None)
+        executor = ChunkExecutor(1, self.cfg)
+        success = False
+
+        def observe(td):
+            if on_step is not None:
+                on_step(td, env)
+
+        try:
+            with eval_mode(policy), seeded_draws(policy, seed):  # as run_episodes([seed]) draws
+                td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
+                observe(td)
+                while True:
+                    action = executor.act(policy, td.unsqueeze(0))[0]
+                    nxt = env.step(td.set("action", action))["next"]
+                    observe(nxt)
+                    success |= bool(nxt["success"])
+                    if bool(nxt["done"]):
+                        return success
+                    td = nxt
+        finally:
+            env.close()
+
     def record_video(self, policy, task: TaskSpec, seed: int, path) -> bool:
         """Play one episode with rendering and write it as an mp4; returns its success.
 
@@ -208,25 +239,9 @@ class Evaluator:
         """
         import imageio.v2 as imageio
 
-        from topic_rl.envs.factory import make_env
-
-        env = make_env(task, self.suite, render_mode="rgb_array")
-        executor = ChunkExecutor(1, self.cfg)
-        frames, success = [], False
-        try:
-            with eval_mode(policy), seeded_draws(policy, seed):  # as run_episodes([seed]) draws
-                td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, batch_size=[]))
-                frames.append(env.render().numpy())
-                while True:
-                    action = executor.act(policy, td.unsqueeze(0))[0]
-                    nxt = env.step(td.set("action", action))["next"]
-                    frames.append(env.render().numpy())
-                    success |= bool(nxt["success"])
-                    if bool(nxt["done"]):
-                        break
-                    td = nxt
-        finally:
-            env.close()
+        frames = []
+        success = self.play_episode(policy, task, seed, lambda td, env: frames.append(env.render().numpy()),
+                                    render=True)
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         imageio.mimsave(path, frames, fps=20)

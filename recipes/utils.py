@@ -27,6 +27,10 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
 
     if not suite.action_dim:
         raise ValueError(f"{suite.path}: the recipes need the suite's shared `action_dim`")
+    if cfg.policy.get("head", "mlp") == "diffusion" and not bc_config(cfg.train).action_norm:
+        warnings.warn("policy.head=diffusion with train.action_norm=false: the diffusion head then "
+                      "works in raw action units, which its noise schedule and sample clip (in units "
+                      "of unit-std actions) are not made for; set train.action_norm=true", stacklevel=2)
     torch.manual_seed(cfg.seed)
     return make_policy(suite.instructions, encoder, state_entries, action_dim=suite.action_dim,
                        horizon=cfg.policy.horizon, width=cfg.policy.width, depth=cfg.policy.depth,
@@ -44,13 +48,8 @@ def make_base_policy(cfg, suite, partition, encoder):
     normalisation fitted on ``partition``."""
     from topic_rl.continual.trainer import fit_normalization
 
-    action_norm = bc_config(cfg.train).action_norm
-    if cfg.policy.get("head", "mlp") == "diffusion" and not action_norm:
-        warnings.warn("policy.head=diffusion with train.action_norm=false: the diffusion head then "
-                      "works in raw action units, which its noise schedule and sample clip (in units "
-                      "of unit-std actions) are not made for; set train.action_norm=true", stacklevel=2)
     policy = make_cfg_policy(cfg, suite, encoder)
-    fit_normalization(policy, partition, encoder, actions=action_norm)
+    fit_normalization(policy, partition, encoder, actions=bc_config(cfg.train).action_norm)
     return policy
 
 

@@ -1,8 +1,10 @@
 """Where a base-session checkpoint's pick-and-place episodes fail: before or after the grasp.
 
 For a task whose state has ``extra/is_grasped``, ``extra/obj_pose`` and ``extra/goal_pos``
-(PickCube), each episode is played as the recipes' evaluator plays it (the run's own chunk
-execution settings, one env in this process) and summarised: the step of the first grasp,
+(PickCube), each episode is the one ``Evaluator.run_episodes([seed])`` plays (the run's own
+chunk execution settings, one env in this process: the recipe's batched evaluation can
+drift from it, and a diffusion head draws other noise there) and is summarised: the step of
+the first grasp,
 the object's highest lift, the closest the object came to the goal, and success. Episodes
 run on the first ``--episodes`` evaluation seeds and, with ``--train-seeds``, from the
 initial states of the run's own training demos. Last line: JSON of the per-episode rows and
@@ -77,9 +79,15 @@ def main() -> None:
     if args.task not in names:
         raise SystemExit(f"--task: {args.task!r} is not a base task of {suite.path}; choose from {names}")
     task = suite.task(args.task)
-    settings = {k: v for k, v in dict(cfg.eval).items() if k in EvalConfig.__dataclass_fields__}
+    # results.json holds the settings the run was evaluated under (.hydra/ holds the last call's)
+    results = args.run / "results.json"
+    run_eval = json.loads(results.read_text())["config"]["eval"] if results.is_file() else dict(cfg.eval)
+    settings = {k: v for k, v in run_eval.items() if k in EvalConfig.__dataclass_fields__}
     evaluator = Evaluator(suite, replace(EvalConfig(**settings), episodes=args.episodes, num_workers=1,
                                          video_dir=None, progress=False))
+    if args.episodes > len(task.eval_seeds):
+        raise SystemExit(f"--episodes: {args.episodes} is more than {task.name}'s "
+                         f"{len(task.eval_seeds)} evaluation seeds")
     groups = {"eval": evaluator.seeds(task, 0),
               "train_seeds": base.task_buffer(task.name).episode_seeds()[: args.train_seeds]}
     out: dict = {"run": str(args.run), "task": task.name, "step": trainer.step}

@@ -339,6 +339,7 @@ def test_dropout_draws_only_in_training_and_keeps_the_initial_weights(encoder):
     torch.manual_seed(0)
     dropped = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2,
                           heads=4, dropout=0.5)
+    assert len(list(plain.parameters())) == len(list(dropped.parameters()))
     for (name, a), b in zip(plain.named_parameters(), dropped.parameters()):
         assert torch.equal(a, b), name
     batch = _batch(1)
@@ -388,3 +389,20 @@ def test_film_value_mixing_separates_entries_that_a_shared_projection_sums(encod
     assert torch.equal(plain(obs)[0], gated(obs)[0])  # the same tokens until the scale learns
     with pytest.raises(ValueError, match="value_mixing must be one of"):
         StateDictTokenizer(16, value_mixing="concat")
+
+
+def test_film_value_mixing_leaves_the_policy_initial_weights_and_outputs_alone(encoder):
+    torch.manual_seed(0)
+    plain = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2, heads=4)
+    torch.manual_seed(0)
+    gated = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2,
+                        heads=4, state_value_mixing="film")
+    shared = dict(plain.named_parameters())
+    extra = {name for name, _ in gated.named_parameters()} - set(shared)
+    assert extra and all("name_scale" in name for name in extra)
+    for name, value in gated.named_parameters():
+        if name in shared:
+            assert torch.equal(value, shared[name]), name
+    batch = _batch(1)
+    with torch.no_grad():
+        assert torch.equal(plain.eval()(batch.clone())["action_chunk"], gated.eval()(batch.clone())["action_chunk"])

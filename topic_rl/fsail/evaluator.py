@@ -206,7 +206,8 @@ class Evaluator:
         """Play the episode :meth:`run_episodes` plays for ``seed`` alone, in this process,
         calling ``on_step(td, env)`` on the reset state and on every step's ``next``
         TensorDict (``render``: the env renders, ``env.render()`` gives the frame); returns
-        its success."""
+        its success. The TensorDict is used on afterwards (it gets the ``action``): clone what
+        you keep."""
         from topic_rl.envs.factory import make_env
 
         env = make_env(task, self.suite, render_mode="rgb_array" if render else None)
@@ -284,15 +285,22 @@ def eval_mode(policy):
 
 @contextlib.contextmanager
 def seeded_draws(policy, seed: int):
-    """Seed the RNGs ``policy`` draws from (the CPU one, and each CUDA device holding its
-    parameters) with ``seed``; every state touched is restored afterwards. Other devices are
-    left alone (``torch.manual_seed`` would seed every CUDA device and restore none)."""
-    params = policy.parameters() if isinstance(policy, nn.Module) else ()
-    cuda = sorted({p.device.index or 0 for p in params if p.device.type == "cuda"})
-    with torch.random.fork_rng(devices=cuda):
-        torch.default_generator.manual_seed(seed)
-        for index in cuda:
-            torch.cuda.default_generators[index].manual_seed(seed)
+    """Seed the RNGs ``policy`` draws from with ``seed``, restoring every state it touches
+    afterwards. For an ``nn.Module`` on CPU or CUDA: the CPU generator and those of the CUDA
+    devices holding its parameters or buffers, other devices left alone. Anything else (a
+    callable, another accelerator): ``torch.manual_seed``, with every CUDA device forked."""
+    tensors = [*policy.parameters(), *policy.buffers()] if isinstance(policy, nn.Module) else None
+    kinds = {t.device.type for t in tensors} if tensors is not None else {"unknown"}
+    if kinds <= {"cpu", "cuda"}:
+        cuda = sorted({t.device.index for t in tensors if t.device.type == "cuda"})
+        with torch.random.fork_rng(devices=cuda):
+            torch.default_generator.manual_seed(seed)
+            for index in cuda:
+                torch.cuda.default_generators[index].manual_seed(seed)
+            yield
+        return
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
         yield
 
 

@@ -67,7 +67,8 @@ class StateDictTokenizer(nn.Module):
             only (a regulariser against compounding errors in closed loop); 0 disables it.
         value_mixing: ``"add"``: token = value_proj(value) + name_proj(name); ``"film"``:
             token = value_proj(value) * (1 + name_scale(name)) + name_proj(name), the scale
-            starting at zero (the same tokens as ``"add"`` at initialisation).
+            starting at zero and drawing nothing from torch's RNG (a policy built with it has
+            the same initial weights and outputs as with ``"add"``).
     """
 
     def __init__(self, width: int, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
@@ -81,7 +82,10 @@ class StateDictTokenizer(nn.Module):
         self.name_proj = nn.Linear(text_dim, width)
         self.name_scale = None
         if value_mixing == "film":
-            self.name_scale = nn.Linear(text_dim, width)
+            # built without drawing from torch's RNG: every module after this one starts from
+            # the weights it gets with "add"
+            with torch.random.fork_rng(devices=[]):
+                self.name_scale = nn.Linear(text_dim, width)
             nn.init.zeros_(self.name_scale.weight)
             nn.init.zeros_(self.name_scale.bias)
         self.names: dict[str, int] = {}
@@ -209,6 +213,7 @@ class RGBDTokenizer(nn.Module):
         max_entry_dim: as :class:`StateDictTokenizer`, for the proprioception entries.
         depth_scale: depth units to metres (ManiSkill: millimetres).
         obs_noise: as :class:`StateDictTokenizer`, on the proprioception values.
+        value_mixing: as :class:`StateDictTokenizer`, for the proprioception tokens.
 
     Example:
         >>> import torch

@@ -4,8 +4,8 @@ For a task whose state has ``extra/is_grasped``, ``extra/obj_pose`` and ``extra/
 (PickCube), each episode is the one ``Evaluator.run_episodes([seed])`` plays (the run's own
 chunk execution settings, one env in this process: the recipe's batched evaluation can
 drift from it, and a diffusion head draws other noise there) and is summarised: the step of
-the first grasp,
-the object's highest lift, the closest the object came to the goal, and success. Episodes
+the first grasp, the object's highest lift, the closest the object came to the goal, and
+success. Episodes
 run on the first ``--episodes`` evaluation seeds and, with ``--train-seeds``, from the
 initial states of the run's own training demos. Last line: JSON of the per-episode rows and
 the counts.

@@ -8,8 +8,9 @@ it, and a diffusion head draws other noise there) and is summarised by the task'
   object came to the goal (success: 2.5 cm).
 - ``PegInsertionSide``: the first grasp of the peg, the closest the peg's head came to the
   hole's axis (the larger of its two lateral offsets, against the hole's radius, which
-  success needs it inside), and the deepest it reached while inside that radius (success:
-  past -15 mm, in the hole's frame).
+  success needs it inside), and the deepest it reached while inside that radius, in the
+  hole's frame: the box's entrance face is at minus the peg's half length (85-125 mm),
+  success is past -15 mm.
 - ``PlugCharger``: the first grasp of the charger, its closest distance to the goal pose
   (success: 5 mm with an angle under 0.2 rad) and the angle at that step.
 
@@ -65,14 +66,16 @@ def peg_step(td, env) -> dict:
     """PegInsertionSide, from the task's own ``evaluate()``: the peg head in the hole's frame."""
     base = env.base_env
     head = base.evaluate()["peg_head_pos_at_hole"][0]
+    # the box is as deep as the peg is long: its entrance face is at minus the peg's half length
     return {"grasped": _grasping(env, base.peg), "depth": float(head[0]),
-            "lateral": float(head[1:].abs().max()), "radius": float(base.box_hole_radii[0])}
+            "lateral": float(head[1:].abs().max()), "radius": float(base.box_hole_radii[0]),
+            "entrance": -float(base.peg_half_sizes[0, 0])}
 
 
 def peg_summary(trace: list[dict]) -> dict:
     radius = trace[0]["radius"]
     aligned = [s["depth"] for s in trace if s["lateral"] <= radius]
-    return {"hole_radius_mm": 1000 * radius,
+    return {"hole_radius_mm": 1000 * radius, "entrance_mm": 1000 * trace[0]["entrance"],
             "closest_lateral_mm": 1000 * min(s["lateral"] for s in trace),
             "deepest_aligned_mm": 1000 * max(aligned) if aligned else None}
 

@@ -49,7 +49,8 @@ def test_peg_step_is_the_head_in_the_hole_frame(fsail15):
         assert step["radius"] == pytest.approx(float(extra["box_hole_radius"].reshape(-1)[0]), abs=1e-6)
         assert step["depth"] == pytest.approx(float(head[0]), abs=1e-4)
         assert step["lateral"] == pytest.approx(float(head[1:].abs().max()), abs=1e-4)
-        assert step["depth"] < -0.015  # the peg starts out of the hole
+        assert step["entrance"] == pytest.approx(-float(extra["peg_half_size"][0]), abs=1e-6)
+        assert step["depth"] < step["entrance"]  # the peg starts out of the hole
         summary = phases.peg_summary([step])
         assert summary["hole_radius_mm"] == pytest.approx(1000 * step["radius"])
     finally:

@@ -7,12 +7,14 @@ it, and a diffusion head draws other noise there) and is summarised by the task'
 - ``PickCube``: the step of the first grasp, the object's highest lift, the closest the
   object came to the goal (success: 2.5 cm).
 - ``PegInsertionSide``: the first grasp of the peg, the closest the peg's head came to the
-  hole's axis (the larger of its two lateral offsets, against the hole's radius, which
-  success needs it inside), and the deepest it reached while inside that radius, in the
-  hole's frame: the box's entrance face is at minus the peg's half length (85-125 mm),
-  success is past -15 mm.
+  hole's axis (the larger of its two lateral offsets; success needs it inside the hole's
+  radius, the peg's half width plus ``clearance``), and the deepest the head reached while
+  inside that radius, with its offset and the peg's tilt to the hole's axis there. Depths
+  are in the hole's frame: the box's entrance face is at minus the peg's half length
+  (85-125 mm), success is past -15 mm.
 - ``PlugCharger``: the first grasp of the charger, its closest distance to the goal pose
-  (success: 5 mm with an angle under 0.2 rad) and the angle at that step.
+  (success: 5 mm with an angle under 0.2 rad), and at that step the angle and the
+  charger's position in the goal's frame (along the prongs, and off that axis).
 
 Lengths are in millimetres. Episodes run on the first ``--episodes`` evaluation seeds and,
 with ``--train-seeds``, from the initial states of the run's own training demos. Last line:
@@ -51,7 +53,7 @@ def pick_step(td, env) -> dict:
     obs = td["observation"]
     missing = [key for key in PICK_ENTRIES if key not in obs.keys(True, True)]
     if missing:
-        raise SystemExit(f"its observations have no {missing}: the pick phases need {list(PICK_ENTRIES)}")
+        raise SystemExit(f"the observations have no {missing}: the PickCube phases need {list(PICK_ENTRIES)}")
     obj = obs["extra", "obj_pose"][:3]
     return {"grasped": bool(obs["extra", "is_grasped"]), "z": float(obj[2]),
             "to_goal": float((obs["extra", "goal_pos"] - obj).norm())}
@@ -63,34 +65,51 @@ def pick_summary(trace: list[dict]) -> dict:
 
 
 def peg_step(td, env) -> dict:
-    """PegInsertionSide, from the task's own ``evaluate()``: the peg head in the hole's frame."""
+    """PegInsertionSide, from the task's own state: the peg head and axis in the hole's frame."""
+    import math
+
     base = env.base_env
     head = base.evaluate()["peg_head_pos_at_hole"][0]
+    # the peg's own x axis in the hole's frame (x: the insertion direction)
+    axis_x = (base.box_hole_pose.inv() * base.peg.pose).to_transformation_matrix()[0, 0, 0]
+    radius = float(base.box_hole_radii[0])
     # the box is as deep as the peg is long: its entrance face is at minus the peg's half length
     return {"grasped": _grasping(env, base.peg), "depth": float(head[0]),
-            "lateral": float(head[1:].abs().max()), "radius": float(base.box_hole_radii[0]),
-            "entrance": -float(base.peg_half_sizes[0, 0])}
+            "lateral": float(head[1:].abs().max()), "radius": radius,
+            "clearance": radius - float(base.peg_half_sizes[0, 1]),
+            "entrance": -float(base.peg_half_sizes[0, 0]),
+            "tilt_deg": math.degrees(math.acos(max(-1.0, min(1.0, float(axis_x)))))}
 
 
 def peg_summary(trace: list[dict]) -> dict:
     radius = trace[0]["radius"]
-    aligned = [s["depth"] for s in trace if s["lateral"] <= radius]
-    return {"hole_radius_mm": 1000 * radius, "entrance_mm": 1000 * trace[0]["entrance"],
+    in_radius = [s for s in trace if s["lateral"] <= radius]
+    deepest = max(in_radius, key=lambda s: s["depth"]) if in_radius else None
+    return {"hole_radius_mm": 1000 * radius, "clearance_mm": 1000 * trace[0]["clearance"],
+            "entrance_mm": 1000 * trace[0]["entrance"],
             "closest_lateral_mm": 1000 * min(s["lateral"] for s in trace),
-            "deepest_aligned_mm": 1000 * max(aligned) if aligned else None}
+            # the deepest the head got while inside the hole's radius, and how it sat there
+            "deepest_in_radius_mm": 1000 * deepest["depth"] if deepest else None,
+            "lateral_there_mm": 1000 * deepest["lateral"] if deepest else None,
+            "tilt_there_deg": deepest["tilt_deg"] if deepest else None}
 
 
 def plug_step(td, env) -> dict:
-    """PlugCharger, from the task's own ``evaluate()``: distance and angle to the goal pose."""
+    """PlugCharger, from the task's own state: distance and angle to the goal pose, and the
+    charger's position in the goal's frame (x: the prongs' direction; 0 when plugged in)."""
     base = env.base_env
     info = base.evaluate()
+    rel = (base.goal_pose.inv() * base.charger.pose).p[0]
     return {"grasped": _grasping(env, base.charger), "dist": float(info["obj_to_goal_dist"][0]),
-            "angle": float(info["obj_to_goal_angle"][0])}
+            "angle": float(info["obj_to_goal_angle"][0]), "axial": float(rel[0]),
+            "off_axis": float(rel[1:].norm())}
 
 
 def plug_summary(trace: list[dict]) -> dict:
     closest = min(trace, key=lambda s: s["dist"])
-    return {"closest_to_goal_mm": 1000 * closest["dist"], "angle_at_closest": closest["angle"]}
+    return {"closest_to_goal_mm": 1000 * closest["dist"], "angle_at_closest": closest["angle"],
+            "axial_at_closest_mm": 1000 * closest["axial"],
+            "off_axis_at_closest_mm": 1000 * closest["off_axis"]}
 
 
 # env_id -> (what one step records, what the episode reports from those records)
@@ -108,7 +127,7 @@ def episode_row(evaluator, policy, task, seed: int) -> dict:
     success = evaluator.play_episode(policy, task, seed, lambda td, env: trace.append(step_fn(td, env)))
     grasped = [t for t, s in enumerate(trace) if s["grasped"]]
     return {"seed": seed, "success": success, "grasp_step": grasped[0] if grasped else None,
-            **{k: round(v, 2) if isinstance(v, float) else v for k, v in summary_fn(trace).items()},
+            **{k: round(v, 3) if isinstance(v, float) else v for k, v in summary_fn(trace).items()},
             "steps": len(trace) - 1}
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -66,8 +67,6 @@ def pick_summary(trace: list[dict]) -> dict:
 
 def peg_step(td, env) -> dict:
     """PegInsertionSide, from the task's own state: the peg head and axis in the hole's frame."""
-    import math
-
     base = env.base_env
     head = base.evaluate()["peg_head_pos_at_hole"][0]
     # the peg's own x axis in the hole's frame (x: the insertion direction)

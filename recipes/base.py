@@ -23,7 +23,15 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from utils import base_fingerprint, bc_config, make_base_policy, make_logger, make_suite  # noqa: E402
+from utils import (  # noqa: E402
+    base_fingerprint,
+    bc_config,
+    make_base_policy,
+    make_eval_config,
+    make_logger,
+    make_suite,
+    make_targets,
+)
 
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 
@@ -32,14 +40,14 @@ import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 def main(cfg: DictConfig) -> None:
     from topic_rl.continual.trainer import BCTrainer
     from topic_rl.data.buffers import build_session_buffers
-    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.fsail.evaluator import Evaluator
     from topic_rl.io import atomic_write_text
     from topic_rl.modules.text import FrozenTextEncoder
 
     torch.set_num_threads(1)
     out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
     suite = make_suite(cfg.suite)
-    buffers = build_session_buffers(suite, shots=max(suite.shots), horizon=cfg.policy.horizon,
+    buffers = build_session_buffers(suite, shots=max(suite.shots), horizon=make_targets(cfg),
                                     seed=cfg.seed)
     base = buffers.partition(0)
     policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
@@ -52,7 +60,7 @@ def main(cfg: DictConfig) -> None:
     train_s = time.time() - t0
 
     t0 = time.time()
-    evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval, resolve=True)))
+    evaluator = Evaluator(suite, make_eval_config(cfg))
     result = evaluator.evaluate(policy, suite.base_tasks)
     eval_s = time.time() - t0
     per_task = {k: {"per_repeat": v.tolist(), "mean": v.mean().item(),

@@ -23,7 +23,15 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from utils import bc_config, config_hash, make_cfg_policy, make_logger, make_suite  # noqa: E402
+from utils import (  # noqa: E402
+    bc_config,
+    config_hash,
+    make_cfg_policy,
+    make_eval_config,
+    make_logger,
+    make_suite,
+    make_targets,
+)
 
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 
@@ -35,7 +43,7 @@ if not OmegaConf.has_resolver("one_minus"):
 def run(cfg: DictConfig) -> float:
     """Run (or resume) one job; returns its Average Acc. (for Hydra sweepers)."""
     from topic_rl.continual import make_strategy
-    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.fsail.evaluator import Evaluator
     from topic_rl.fsail.runner import run_fsail
     from topic_rl.fsail.stream import FSAILStream
     from topic_rl.modules.text import FrozenTextEncoder
@@ -50,9 +58,9 @@ def run(cfg: DictConfig) -> float:
     strategy = make_strategy(cfg.method.name, policy, encoder, base=bc_config(cfg.train),
                              session=bc_config(cfg.session), logger=logger,
                              **OmegaConf.to_container(cfg.method.options, resolve=True))
-    stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=cfg.policy.horizon,
+    stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=make_targets(cfg),
                          memory_per_task=strategy.memory_per_task, access=strategy.access)
-    evaluator = Evaluator(suite, EvalConfig(**OmegaConf.to_container(cfg.eval, resolve=True)))
+    evaluator = Evaluator(suite, make_eval_config(cfg))
     suite_text = Path(suite.path).read_text()
     extra = [] if suite is full_suite else [cfg.base_tasks]
     signature = strategy.base_signature()

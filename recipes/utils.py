@@ -27,20 +27,46 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
 
     if not suite.action_dim:
         raise ValueError(f"{suite.path}: the recipes need the suite's shared `action_dim`")
-    if cfg.policy.get("head", "mlp") == "diffusion" and not bc_config(cfg.train).action_norm:
+    action = cfg.policy.get("action", "dense")
+    if action == "dense" and cfg.policy.get("head", "mlp") == "diffusion" and not bc_config(cfg.train).action_norm:
         warnings.warn("policy.head=diffusion with train.action_norm=false: the diffusion head then "
                       "works in raw action units, which its noise schedule and sample clip (in units "
                       "of unit-std actions) are not made for; set train.action_norm=true", stacklevel=2)
     torch.manual_seed(cfg.seed)
     return make_policy(suite.instructions, encoder, state_entries, action_dim=suite.action_dim,
-                       horizon=cfg.policy.horizon, width=cfg.policy.width, depth=cfg.policy.depth,
+                       horizon=make_targets(cfg).horizon, width=cfg.policy.width, depth=cfg.policy.depth,
                        heads=cfg.policy.heads, max_tokens=cfg.policy.max_tokens,
                        max_entry_dim=cfg.policy.max_entry_dim, obs_noise=cfg.policy.get("obs_noise", 0.0),
                        head_pool=cfg.policy.get("head_pool", "mean"), head=cfg.policy.get("head", "mlp"),
                        diffusion_steps=cfg.policy.get("diffusion_steps", 100),
                        diffusion_sample_steps=cfg.policy.get("diffusion_sample_steps", 10),
                        dropout=cfg.policy.get("dropout", 0.0),
-                       state_value_mixing=cfg.policy.get("state_value_mixing", "add"))
+                       state_value_mixing=cfg.policy.get("state_value_mixing", "add"),
+                       action=action, keypose_prototypes=cfg.policy.get("keypose_prototypes", 64),
+                       keypose_anchors=cfg.policy.get("keypose_anchors", True))
+
+
+def make_targets(cfg):
+    """What the buffers pair each transition with: the next ``policy.keyposes`` key poses
+    (``policy.action=keypose``) or the next ``policy.horizon`` actions (``dense``)."""
+    from topic_rl.data.buffers import ActionTargets
+
+    if cfg.policy.get("action", "dense") == "keypose":
+        return ActionTargets("keypose", cfg.policy.get("keyposes", 1))
+    return ActionTargets("dense", cfg.policy.horizon)
+
+
+def make_eval_config(cfg):
+    """The evaluator's settings of ``cfg.eval``. Key poses are executed one at a time and the
+    policy queried again at each arrival: no chunk stride, no temporal ensembling."""
+    from omegaconf import OmegaConf
+
+    from topic_rl.fsail.evaluator import EvalConfig
+
+    settings = OmegaConf.to_container(cfg.eval, resolve=True)
+    if cfg.policy.get("action", "dense") == "keypose":
+        settings.update(action="keypose", steps_per_chunk=1, temporal_ensemble=False)
+    return EvalConfig(**settings)
 
 
 def make_base_policy(cfg, suite, partition, encoder):
@@ -89,7 +115,7 @@ def load_base_run(run: Path):
         cfg.seed, cfg.policy = state["fingerprint"]["seed"], state["fingerprint"]["policy"]
         cfg.train = {**OmegaConf.to_container(cfg.train), **state["config"]}
     suite = make_suite(cfg.suite)
-    base = build_session_buffers(suite, shots=max(suite.shots), horizon=cfg.policy.horizon,
+    base = build_session_buffers(suite, shots=max(suite.shots), horizon=make_targets(cfg),
                                  seed=cfg.seed).partition(0)
     policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
     trainer = BCTrainer(policy, bc_config(cfg.train), checkpoint=ckpt,

@@ -8,7 +8,10 @@ policy:
   width: 128
   depth: 3
   heads: 4
-  horizon: 16            # H: actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
+  action: keypose        # keypose: the next key end-effector pose(s), reached by the executor (SPEC 2) | dense: H-step action chunks (the baseline)
+  keyposes: 1            # K: key poses predicted per query (keypose; the executor reaches the first)
+  keypose_prototypes: 64 # learned offsets the key-pose head mixes
+  horizon: 16            # dense: H, actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
   max_tokens: 16         # m: language tokens per instruction
   max_entry_dim: 32
   head_pool: mean        # mean | attention (learned token weights before the action head)
@@ -26,7 +29,8 @@ train:
   loss_function: l1
   action_norm: true      # fit per-dimension action mean/std on the base data; the loss counts in those units
   checkpoint_every: 500
-eval:
+eval:                    # with policy.action=keypose, steps_per_chunk and temporal_ensemble do not apply
+  executor: null         # key poses: KeyPoseEnv's ExecutorConfig fields (null: its defaults)
   episodes: null         # null: the suite's eval_episodes
   repeats: null          # null: the suite's eval_repeats
   num_workers: 2

@@ -15,7 +15,10 @@ policy:
   width: 128
   depth: 3
   heads: 4
-  horizon: 16            # H: actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
+  action: keypose        # keypose: the next key end-effector pose(s), reached by the executor (SPEC 2) | dense: H-step action chunks (the baseline)
+  keyposes: 1            # K: key poses predicted per query (keypose; the executor reaches the first)
+  keypose_prototypes: 64 # learned offsets the key-pose head mixes
+  horizon: 16            # dense: H, actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
   max_tokens: 16
   max_entry_dim: 32
   head_pool: mean        # mean | attention (learned token weights before the action head)
@@ -42,7 +45,8 @@ session:                 # every incremental session
   grad_clip: 1.0
   loss_function: l1
   checkpoint_every: 100000
-eval:
+eval:                    # with policy.action=keypose, steps_per_chunk and temporal_ensemble do not apply
+  executor: null         # key poses: KeyPoseEnv's ExecutorConfig fields (null: its defaults)
   episodes: null         # null: the suite's eval_episodes
   repeats: null          # null: the suite's eval_repeats
   num_workers: 2

@@ -6,6 +6,7 @@ from tensordict import TensorDict
 
 from topic_rl.continual import make_strategy
 from topic_rl.continual.trainer import BCConfig
+from topic_rl.data.buffers import ActionTargets
 from topic_rl.fsail.evaluator import EvalConfig, Evaluator
 from topic_rl.fsail.runner import RunCheckpointError, run_fsail
 from topic_rl.fsail.stream import FSAILStream
@@ -18,15 +19,19 @@ def encoder():
     return FrozenTextEncoder()
 
 
-def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, shot_seed_episodes=0, **options):
+def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, shot_seed_episodes=0,
+         action="dense", **options):
     torch.manual_seed(0)
-    policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=4, width=32, depth=1)
+    horizon = 4 if action == "dense" else 1
+    policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=horizon, width=32, depth=1,
+                         action=action)
     strategy = make_strategy(method, policy, encoder, base=BCConfig(steps=40, batch_size=32, progress=False),
                              session=BCConfig(steps=20, batch_size=16, warmup_steps=5, progress=False),
                              **options)
-    stream = FSAILStream(suite, shots=1, seed=0, horizon=4, memory_per_task=strategy.memory_per_task,
-                         access=strategy.access, root=cache)
-    evaluator = Evaluator(suite, EvalConfig(episodes=1, repeats=1, num_workers=1, progress=False))
+    stream = FSAILStream(suite, shots=1, seed=0, horizon=ActionTargets(action, horizon),
+                         memory_per_task=strategy.memory_per_task, access=strategy.access, root=cache)
+    evaluator = Evaluator(suite, EvalConfig(episodes=1, repeats=1, num_workers=1, progress=False,
+                                            action=action, steps_per_chunk=None if action == "dense" else 1))
     return run_fsail(strategy, stream, evaluator, out_dir=out, base_dir=base_dir, stop_after=stop_after,
                      run_info={"method": method}, shot_seed_episodes=shot_seed_episodes)
 
@@ -164,3 +169,15 @@ def test_checkpoints_and_the_base_evaluation_match_by_suite_content_not_path(tin
     assert fingerprints_match(legacy, current, tiny_suite_path)
     assert not fingerprints_match({**legacy, "run": {"method": "replay"}}, current, tiny_suite_path)
     assert not fingerprints_match({**legacy, "suite": str(copy.with_name("other.yaml"))}, current, tiny_suite_path)
+
+
+@pytest.mark.parametrize("method", ["finetune", "replay", "ewc", "sprompts", "tsp", "topic", "joint"])
+def test_every_method_runs_on_key_pose_actions(method, tiny_suite, demo_cache, encoder, tmp_path_factory):
+    base = tmp_path_factory.getbasetemp() / "shared_keypose_base"
+    out = tmp_path_factory.mktemp(f"keypose-{method}")
+    result = _run(method, tiny_suite, demo_cache, encoder, out, base_dir=base, action="keypose")
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["complete"] and saved["method"] == method
+    assert saved["config"] is None and result["acc_matrix"] == saved["acc_matrix"]
+    # the key-pose evaluation is not the dense one's: the shared base evaluation is its own
+    assert json.loads((base / "eval.json").read_text())["fingerprint"]["eval"]["action"] == "keypose"

@@ -26,7 +26,7 @@ def test_a_diffusion_head_without_action_normalisation_is_warned_about(demo_cach
     from topic_rl.modules.text import FrozenTextEncoder
 
     cfg = OmegaConf.load(Path(__file__).resolve().parents[2] / "recipes" / "config" / "base.yaml")
-    cfg.policy.update(width=16, depth=1, horizon=4, head="diffusion")
+    cfg.policy.update(width=16, depth=1, horizon=4, head="diffusion", action="dense")
     cfg.train.action_norm = False
     partition = build_session_buffers(tiny_suite, shots=1, horizon=4, seed=0, root=demo_cache).partition(0)
     with pytest.warns(UserWarning, match="train.action_norm=true"):

@@ -32,7 +32,9 @@ from tqdm import tqdm
 
 from topic_rl.io import atomic_save
 from topic_rl.modules.heads import ChunkHead, DiffusionChunkHead
-from topic_rl.modules.policy import ACTION_KEY, action_head, state_tokenizer
+from topic_rl.modules.keypose_head import KeyPoseHead
+from topic_rl.modules.policy import ACTION_KEY, action_head, split_at_head, state_tokenizer
+from topic_rl.objectives.keypose import KeyPoseLoss
 
 
 @dataclass
@@ -86,13 +88,8 @@ class DiffusionChunkLoss(LossModule):
 
     def __init__(self, policy: TensorDictSequential):
         super().__init__()
-        *front, head = policy.module
-        if not isinstance(head.module, DiffusionChunkHead):
-            raise ValueError(f"DiffusionChunkLoss needs a policy ending in a DiffusionChunkHead, "
-                             f"this one ends in {type(head.module).__name__}")
-        self.front = TensorDictSequential(*front)
-        self.head_in_keys = list(head.in_keys)
-        self.head = head.module
+        self.front, self.head_in_keys, self.head = split_at_head(policy, DiffusionChunkHead,
+                                                                 "DiffusionChunkLoss")
         self.denoise = DiffusionBCLoss(self.head.actor)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -110,9 +107,12 @@ def make_bc_loss(policy: nn.Module, loss_function: str = "l1") -> LossModule:
     """The BC loss of ``policy``'s head: torchrl's ``BCLoss`` on action chunks in normalised
     action units, padded steps excluded, for the deterministic head (``loss_function`` the
     elementwise loss); :class:`DiffusionChunkLoss` for a diffusion head, whose loss is its
-    denoising MSE whatever ``loss_function`` says."""
+    denoising MSE whatever ``loss_function`` says; :class:`~topic_rl.objectives.KeyPoseLoss`
+    for a key-pose head."""
     if loss_function not in ELEMENTWISE_LOSSES:
         raise ValueError(f"loss_function must be one of {sorted(ELEMENTWISE_LOSSES)}, got {loss_function!r}")
+    if isinstance(action_head(policy), KeyPoseHead):
+        return KeyPoseLoss(policy)
     if isinstance(action_head(policy), DiffusionChunkHead):
         return DiffusionChunkLoss(policy)
     loss = BCLoss(policy, loss_function=NormalizedActionLoss(action_head(policy), loss_function))
@@ -153,7 +153,11 @@ def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool 
         tokenizer.register_observations(obs, encoder)
     tokenizer.fit_normalization(obs)
     if actions:
-        action_head(policy).fit_action_normalization(torch.cat([td["action"] for td in parts]))
+        head = action_head(policy)
+        head.fit_action_normalization(torch.cat([td["action"] for td in parts]))
+        if isinstance(head, KeyPoseHead):  # its prototypes start at the demos' rotations
+            head.fit_targets(torch.cat([td["action_chunk"] for td in parts]),
+                             torch.Generator().manual_seed(0))
 
 
 def sampler_generators(source) -> list[torch.Generator]:

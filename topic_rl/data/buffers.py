@@ -25,12 +25,54 @@ Example:
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field, replace
+
 import torch
 import torch.nn.functional as F
 from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 
+from topic_rl.data.keyposes import KeyframeConfig, add_keypose_targets
 from topic_rl.data.store import episode_bounds
+
+TARGET_KINDS = ("keypose", "dense")
+
+
+@dataclass(frozen=True)
+class ActionTargets:
+    """What every sampled transition is paired with, as ``action_chunk`` / ``action_is_pad``.
+
+    ``kind="dense"``: its next ``horizon`` control actions (:func:`add_action_chunks`);
+    ``"keypose"``: its next ``horizon`` key poses (:func:`~topic_rl.data.keyposes.add_keypose_targets`),
+    key frames found by ``keyframes`` (a task's own rule, e.g. ``path_error`` for drawing,
+    replaces ``keyframes.rule``), from every transition or only the key-pose ``"arrivals"``
+    (``samples``, :func:`~topic_rl.data.keyposes.add_keypose_targets`).
+    """
+
+    kind: str = "dense"
+    horizon: int = 8
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    samples: str = "all"  # keypose: "all" transitions or the "arrivals" a policy is queried from
+
+    def __post_init__(self):
+        if self.kind not in TARGET_KINDS:
+            raise ValueError(f"action targets must be one of {TARGET_KINDS}, got {self.kind!r}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+
+    def add(self, td: TensorDictBase, action_dim: int | None = None, rule: str | None = None) -> TensorDictBase:
+        """``td`` (one task's demo transitions) with its targets added."""
+        if self.kind == "dense":
+            return add_action_chunks(td, self.horizon, action_dim)
+        if action_dim is not None and td["action"].shape[-1] < action_dim:
+            td["action"] = F.pad(td["action"], (0, action_dim - td["action"].shape[-1]))
+        cfg = self.keyframes if rule is None else replace(self.keyframes, rule=rule)
+        return add_keypose_targets(td, self.horizon, cfg, self.samples)
+
+
+def as_targets(horizon: int | ActionTargets) -> ActionTargets:
+    """An :class:`ActionTargets` from one, or from a dense chunk length."""
+    return horizon if isinstance(horizon, ActionTargets) else ActionTargets("dense", int(horizon))
 
 
 class PartitionLockedError(PermissionError):
@@ -66,11 +108,12 @@ class TaskReplayBuffer(TensorDictReplayBuffer):
     the action chunks, ``H`` times the actions, are built in memory.
     """
 
-    def __init__(self, demos: TensorDictBase, *, horizon: int, instruction: int,
-                 action_dim: int | None = None, name: str = "", generator=None):
+    def __init__(self, demos: TensorDictBase, *, horizon: int | ActionTargets, instruction: int,
+                 action_dim: int | None = None, name: str = "", generator=None,
+                 keyframe_rule: str | None = None):
         # a shallow copy: the new entries must not be written into the cached demos
         td = TensorDict({k: demos.get(k) for k in demos.keys()}, batch_size=demos.batch_size)
-        td = add_action_chunks(td, horizon, action_dim)
+        td = as_targets(horizon).add(td, action_dim, keyframe_rule)
         td["instruction"] = torch.full(td.batch_size, instruction, dtype=torch.int64)
         super().__init__(storage=TensorStorage(td), sampler=RandomSampler(), generator=generator)
         self.name = name
@@ -172,13 +215,14 @@ class SessionReplayBuffers:
     """One replay partition per FSAIL session, with the access rule enforced.
 
     Args:
-        horizon: action-chunk length H.
+        horizon: action-chunk length H, or the :class:`ActionTargets` (key poses or chunks).
         action_dim: the suite's shared action width (actions are zero-padded to it).
         seed: seeds the buffers' sampling generator (reproducible batches).
     """
 
-    def __init__(self, horizon: int = 8, action_dim: int | None = None, seed: int | None = None):
-        self.horizon = horizon
+    def __init__(self, horizon: int | ActionTargets = 8, action_dim: int | None = None,
+                 seed: int | None = None):
+        self.horizon = as_targets(horizon)
         self.action_dim = action_dim
         self._generator = torch.Generator()
         if seed is not None:
@@ -186,12 +230,13 @@ class SessionReplayBuffers:
         self._partitions: dict[int, SessionPartition] = {}
 
     def add_session(self, session: int, demos: dict[str, TensorDictBase],
-                    instructions: dict[str, int], generator: torch.Generator | None = None
-                    ) -> SessionPartition:
+                    instructions: dict[str, int], generator: torch.Generator | None = None,
+                    keyframe_rules: dict[str, str] | None = None) -> SessionPartition:
         """Make session ``session``'s partition from ``{task name: demo TensorDict}``.
 
         ``instructions`` maps each task to its instruction index in the suite's table;
-        ``generator`` (default: the shared one) draws this partition's batches.
+        ``generator`` (default: the shared one) draws this partition's batches;
+        ``keyframe_rules`` a task's own key-frame rule (key-pose targets).
         """
         if session in self._partitions:
             raise ValueError(f"session {session} already has a partition")
@@ -201,7 +246,8 @@ class SessionReplayBuffers:
         generator = generator or self._generator
         tasks = {
             name: TaskReplayBuffer(td, horizon=self.horizon, instruction=instructions[name],
-                                   action_dim=self.action_dim, name=name, generator=generator)
+                                   action_dim=self.action_dim, name=name, generator=generator,
+                                   keyframe_rule=(keyframe_rules or {}).get(name))
             for name, td in demos.items()
         }
         part = SessionPartition(session, tasks, generator)
@@ -279,7 +325,7 @@ def session_demos(suite, session: int, shots: int, *, seed: int = 0, root=None
     return out
 
 
-def build_session_buffers(suite, shots: int, *, horizon: int = 8, seed: int = 0,
+def build_session_buffers(suite, shots: int, *, horizon: int | ActionTargets = 8, seed: int = 0,
                           root=None) -> SessionReplayBuffers:
     """Every session's partition at once (session 0 = base tasks, t = incremental task t).
 
@@ -290,5 +336,6 @@ def build_session_buffers(suite, shots: int, *, horizon: int = 8, seed: int = 0,
     for s in range(len(suite.incremental_tasks) + 1):
         tasks = session_tasks(suite, s)
         buffers.add_session(s, session_demos(suite, s, shots, seed=seed, root=root),
-                            {t.name: t.instruction_id for t in tasks})
+                            {t.name: t.instruction_id for t in tasks},
+                            keyframe_rules={t.name: t.keyframes for t in tasks})
     return buffers

@@ -13,6 +13,7 @@ import functools
 import torch
 from torchrl.envs import EnvBase, ParallelEnv
 
+from topic_rl.envs.keypose_env import ExecutorConfig, KeyPoseEnv
 from topic_rl.envs.maniskill import ManiSkillEnv
 from topic_rl.envs.suite import Suite, TaskSpec
 
@@ -25,12 +26,14 @@ def make_env(
     sim_backend: str | None = None,
     render_mode: str | None = None,
     instruction_id: int | None = None,
+    executor: ExecutorConfig | None = None,
     **overrides,
-) -> ManiSkillEnv:
+) -> EnvBase:
     """A :class:`ManiSkillEnv` with the task's controller, obs mode and episode limit.
 
     ``instruction_id`` selects a paraphrase (default: the task's main instruction).
-    ``overrides`` replace any of ``obs_mode``, ``control_mode``, ``max_episode_steps``.
+    ``executor`` wraps it in a :class:`~topic_rl.envs.keypose_env.KeyPoseEnv` (actions are
+    key poses). ``overrides`` replace any of ``obs_mode``, ``control_mode``, ``max_episode_steps``.
     """
     kwargs = dict(
         obs_mode=task.obs_mode,
@@ -39,7 +42,7 @@ def make_env(
     )
     kwargs.update(overrides)
     try:
-        return ManiSkillEnv(
+        env = ManiSkillEnv(
             task.env_id,
             num_envs=num_envs,
             sim_backend=sim_backend or ("gpu" if num_envs > 1 else suite.sim_backend),
@@ -50,6 +53,7 @@ def make_env(
             env_kwargs=task.env_kwargs(),
             **kwargs,
         )
+        return env if executor is None else KeyPoseEnv(env, executor)
     except ValueError as err:  # name the suite file and task the bad value came from
         raise ValueError(f"{suite.path}: task {task.name}: {err}") from None
 

@@ -43,7 +43,9 @@ _TASK_FIELDS = {
     "eval_episodes": (int, "a positive integer"),
     "eval_repeats": (int, "a positive integer"),
 }
-_OPTIONAL_TASK_FIELDS = {"robot_uids": (str, "a ManiSkill robot id such as 'panda_stick'")}
+_OPTIONAL_TASK_FIELDS = {"robot_uids": (str, "a ManiSkill robot id such as 'panda_stick'"),
+                         "keyframes": (str, "a key-frame rule: 'peract' (default) or 'path_error'")}
+KEYFRAME_RULES = ("peract", "path_error")
 _SUITE_FIELDS = {"name", "description", "defaults", "tasks", "shots", "sim_backend", "action_dim"}
 
 
@@ -78,6 +80,7 @@ class TaskSpec:
     instruction_id: int = 0
     paraphrase_ids: tuple[int, ...] = ()
     robot_uids: str | None = None
+    keyframes: str = "peract"  # how key frames are found in its demos (topic_rl.data.keyposes)
 
     @property
     def eval_seeds(self) -> range:
@@ -180,6 +183,10 @@ def _resolve_task(path: Path, i: int, entry: Any, defaults: dict) -> dict:
     for key, (typ, expected) in _OPTIONAL_TASK_FIELDS.items():
         if task.get(key) is not None:
             _check_type(path, f"{where}.{key}", task[key], typ, expected)
+    if task.get("keyframes") is not None and task["keyframes"] not in KEYFRAME_RULES:
+        raise SuiteError(path, f"{where}.keyframes", f"one of {KEYFRAME_RULES}", task["keyframes"])
+    if task.get("keyframes") is None:
+        task.pop("keyframes", None)
     if not re.fullmatch(r"[A-Za-z0-9_]+-v\d+", task["env_id"]):
         raise SuiteError(path, f"{where}.env_id", "a ManiSkill environment id such as 'PickCube-v1'",
                          task["env_id"])

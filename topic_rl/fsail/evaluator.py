@@ -54,9 +54,17 @@ class EvalConfig:
     video_dir: str | None = None  # record videos of the first episodes of each task here
     video_episodes: int = 1
     progress: bool = True
+    action: str = "dense"  # "keypose": the policy's chunk is key poses, reached by KeyPoseEnv
+    executor: dict | None = None  # ExecutorConfig fields (keypose)
 
     def __post_init__(self):
         # checked here, not when the first episode starts (after a whole training run)
+        if self.action not in ("dense", "keypose"):
+            raise ValueError(f"eval.action must be 'dense' or 'keypose', got {self.action!r}")
+        if self.action == "keypose" and self.temporal_ensemble:
+            raise ValueError("eval.temporal_ensemble averages control actions step by step; key "
+                             "poses are re-queried at each arrival: set eval.temporal_ensemble=false")
+        self.executor_config()  # a bad executor field fails now
         if self.backend not in ("parallel", "serial"):
             raise ValueError(f"eval.backend must be 'parallel' or 'serial', got {self.backend!r}")
         for name in ("episodes", "repeats", "steps_per_chunk"):
@@ -65,6 +73,20 @@ class EvalConfig:
                 raise ValueError(f"eval.{name} must be at least 1 (or null: the suite's value), got {value}")
         if self.num_workers < 1:
             raise ValueError(f"eval.num_workers must be at least 1, got {self.num_workers}")
+
+
+    def executor_config(self):
+        """The :class:`~topic_rl.envs.keypose_env.ExecutorConfig` key poses are reached with
+        (``None`` for dense actions)."""
+        if self.action != "keypose":
+            return None
+        from topic_rl.envs.keypose_env import ExecutorConfig
+
+        try:
+            return ExecutorConfig(**(self.executor or {}))
+        except TypeError as err:
+            raise ValueError(f"eval.executor: {err} (fields: "
+                             f"{sorted(ExecutorConfig.__dataclass_fields__)})") from None
 
 
 class ChunkExecutor:
@@ -154,7 +176,7 @@ class Evaluator:
 
     def _run_episodes(self, policy, task: TaskSpec, seeds: list[int]) -> torch.Tensor:
         workers = max(1, min(self.cfg.num_workers, len(seeds)))
-        fns = worker_env_fns(task, self.suite, workers, seeds)
+        fns = worker_env_fns(task, self.suite, workers, seeds, executor=self.cfg.executor_config())
         serial = workers == 1 or self.cfg.backend == "serial"
         tic = time.perf_counter()
         # torchrl's batched envs (and the in-process worker envs) reset this process's torch
@@ -179,7 +201,10 @@ class Evaluator:
                 td.set("action", executor.act(policy, td))
                 td.set("_step", active.clone())
                 nxt = env.step(td).get("next")
-                self.steps += int(active.sum())
+                if "inner_steps" in nxt.keys():  # key poses: every control step they took
+                    self.steps += int(nxt["inner_steps"].reshape(workers)[active].sum())
+                else:
+                    self.steps += int(active.sum())
                 succeeded |= nxt["success"].reshape(workers) & active
                 ended = nxt["done"].reshape(workers) & active
                 td = _carry(td, nxt, active)
@@ -210,7 +235,8 @@ class Evaluator:
         you keep."""
         from topic_rl.envs.factory import make_env
 
-        env = make_env(task, self.suite, render_mode="rgb_array" if render else None)
+        env = make_env(task, self.suite, render_mode="rgb_array" if render else None,
+                       executor=self.cfg.executor_config())
         executor = ChunkExecutor(1, self.cfg)
         success = False
 

@@ -32,6 +32,7 @@ import torch
 from tensordict import LazyStackedTensorDict, TensorDictBase
 
 from topic_rl.data.buffers import (
+    ActionTargets,
     PartitionLockedError,
     SessionPartition,
     SessionReplayBuffers,
@@ -76,7 +77,8 @@ class ReplayMemory:
             raise MemoryBoundError(f"task {task.name} is already in the replay memory")
         self._tasks[task.name] = TaskReplayBuffer(
             select_episodes(demos, episodes), horizon=self.horizon, instruction=task.instruction_id,
-            action_dim=self.action_dim, name=task.name, generator=self._generator)
+            action_dim=self.action_dim, name=task.name, generator=self._generator,
+            keyframe_rule=task.keyframes)
         self.kept[task.name] = {"session": session, "episodes": list(episodes)}
 
     @property
@@ -126,13 +128,14 @@ class FSAILStream:
         suite: the FSAIL suite.
         shots: demos per incremental task (one of ``suite.shots``, usually 1 or 5).
         seed: draws the shots, the memory's demos and every batch.
-        horizon: action-chunk length H of the buffers.
+        horizon: action-chunk length H of the buffers, or their
+            :class:`~topic_rl.data.buffers.ActionTargets` (key poses or chunks).
         memory_per_task: declared replay memory (0: none).
         access: ``"continual"`` (the FSAIL rule) or ``"joint"`` (oracle reference).
         root: demo cache (default ``$TOPIC_RL_CACHE``).
     """
 
-    def __init__(self, suite: Suite, shots: int, *, seed: int = 0, horizon: int = 8,
+    def __init__(self, suite: Suite, shots: int, *, seed: int = 0, horizon: int | ActionTargets = 8,
                  memory_per_task: int = 0, access: str = "continual", root=None):
         if suite.shots and shots not in suite.shots:
             raise ValueError(f"{suite.path}: shots={shots} is not one of the suite's {suite.shots}")
@@ -167,7 +170,8 @@ class FSAILStream:
         tasks = session_tasks(self.suite, index)
         demos = session_demos(self.suite, index, self.shots, seed=self.seed, root=self.root)
         part = self.buffers.add_session(index, demos, {t.name: t.instruction_id for t in tasks},
-                                        generator=_generator(self.seed, index))
+                                        generator=_generator(self.seed, index),
+                                        keyframe_rules={t.name: t.keyframes for t in tasks})
         self.current = index
         if self.memory is not None:
             self.memory.reseed(_generator(self.seed, index, salt=7))
@@ -190,7 +194,8 @@ class FSAILStream:
             if session not in self.buffers.sessions:
                 self.buffers.add_session(
                     session, session_demos(self.suite, session, self.shots, seed=self.seed, root=self.root),
-                    {t.name: t.instruction_id for t in tasks}, generator=_generator(self.seed, session))
+                    {t.name: t.instruction_id for t in tasks}, generator=_generator(self.seed, session),
+                    keyframe_rules={t.name: t.keyframes for t in tasks})
             return
         if self.memory is not None and any(t.name not in self.memory.kept for t in tasks):
             # the same demos the session trained on, re-read from the cache (the stream is the

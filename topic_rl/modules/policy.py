@@ -28,11 +28,13 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 
 from topic_rl.modules.heads import HEADS, ChunkActionHead, ChunkHead, DiffusionChunkHead
+from topic_rl.modules.keypose_head import KeyPoseHead
 from topic_rl.modules.text import FrozenTextEncoder, InstructionTable
 from topic_rl.modules.tokenizers import LanguageProjection, RGBDTokenizer, StateDictTokenizer
 from topic_rl.modules.transformer import MultiViewTransformer
 
 ACTION_KEY = "action_chunk"
+ACTION_SPACES = ("keypose", "dense")
 
 
 def make_policy(
@@ -57,6 +59,9 @@ def make_policy(
     diffusion_sample_steps: int = 10,
     dropout: float = 0.0,
     state_value_mixing: str = "add",
+    action: str = "dense",
+    keypose_prototypes: int = 64,
+    keypose_anchors: bool = True,
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -70,9 +75,22 @@ def make_policy(
     :class:`DiffusionChunkHead` (``diffusion_steps`` noise levels in training,
     ``diffusion_sample_steps`` DDIM steps per query). ``dropout`` is the MVTE's dropout rate
     (attention and feed-forward, training only). ``state_value_mixing`` is the state
-    tokenizer's ``value_mixing`` (``"add"`` or ``"film"``, :class:`StateDictTokenizer`)."""
+    tokenizer's ``value_mixing`` (``"add"`` or ``"film"``, :class:`StateDictTokenizer`).
+
+    ``action="keypose"`` makes the head a :class:`~topic_rl.modules.keypose_head.KeyPoseHead`:
+    ``action_chunk`` is then the next ``horizon`` key poses ``[*B, K, 8]`` (tcp world pose and
+    gripper, executed by :class:`~topic_rl.envs.keypose_env.KeyPoseEnv`), each relative to a
+    frame of the observation (``keypose_prototypes`` learned offsets, ``keypose_anchors``:
+    may move a held object's frame); ``head`` and the diffusion settings are then unused.
+    ``"dense"`` (the baseline) predicts ``horizon`` control actions."""
+    if action not in ACTION_SPACES:
+        raise ValueError(f"policy action must be one of {ACTION_SPACES}, got {action!r}")
     if head not in HEADS:
         raise ValueError(f"policy head must be one of {HEADS}, got {head!r}")
+    if cameras and action == "keypose":
+        raise NotImplementedError("the key-pose head reads its frames from state entries; camera "
+                                  "observations need a head over image heatmaps (not built): use "
+                                  "state_dict observations with policy.action=keypose")
     if cameras:
         tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim,
                                   obs_noise=obs_noise, value_mixing=state_value_mixing)
@@ -81,6 +99,7 @@ def make_policy(
         tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise,
                                        value_mixing=state_value_mixing)
         tokenizer.register_names(state_entries, encoder)
+        tokenizer.return_name_tokens = action == "keypose"
     mvte_in = [("language", "tokens"), ("language", "mask"), ("obs_tokens", "tokens"),
                ("obs_tokens", "mask")] + ([prompt_key] if prompt_key is not None else [])
     return TensorDictSequential(
@@ -90,14 +109,27 @@ def make_policy(
         TensorDictModule(LanguageProjection(width), in_keys=[("language", "embedding"), ("language", "mask")],
                          out_keys=[("language", "tokens"), ("language", "mask")]),
         TensorDictModule(tokenizer, in_keys=["observation"],
-                         out_keys=[("obs_tokens", "tokens"), ("obs_tokens", "mask")]),
+                         out_keys=[("obs_tokens", "tokens"), ("obs_tokens", "mask")]
+                         + ([("obs_tokens", "names")] if action == "keypose" else [])),
         TensorDictModule(MultiViewTransformer(width, depth, heads, dropout=dropout), in_keys=mvte_in,
                          out_keys=[("features", "x"), ("features", "mask"), ("features", "prompts")]),
         # the head last: the modules before it draw their initial weights as they always did
-        TensorDictModule(_make_head(head, width, horizon, action_dim, head_pool, diffusion_steps,
-                                    diffusion_sample_steps),
-                         in_keys=[("features", "x"), ("features", "mask")], out_keys=[ACTION_KEY]),
+        _head_module(action, head, width, horizon, action_dim, head_pool, diffusion_steps,
+                     diffusion_sample_steps, max_entry_dim, keypose_prototypes, keypose_anchors),
     )
+
+
+def _head_module(action: str, head: str, width: int, horizon: int, action_dim: int, pool: str,
+                 diffusion_steps: int, diffusion_sample_steps: int, max_entry_dim: int,
+                 prototypes: int, anchors: bool) -> TensorDictModule:
+    features = [("features", "x"), ("features", "mask")]
+    if action == "keypose":
+        return TensorDictModule(KeyPoseHead(width, horizon, max_entry_dim, prototypes, anchors=anchors,
+                                            pool=pool),
+                                in_keys=features + ["observation", ("obs_tokens", "names")],
+                                out_keys=[ACTION_KEY])
+    return TensorDictModule(_make_head(head, width, horizon, action_dim, pool, diffusion_steps,
+                                       diffusion_sample_steps), in_keys=features, out_keys=[ACTION_KEY])
 
 
 def _make_head(head: str, width: int, horizon: int, action_dim: int, pool: str,
@@ -158,6 +190,18 @@ def policy_weight_names(policy: TensorDictSequential, scope: str = "head") -> li
                 block = (f"module.{i}.module.encoder.layers.{last}.", f"module.{i}.module.norm.")
                 chosen |= {n for n in names if n.startswith(block)}
     return [n for n in names if n in chosen]
+
+
+def split_at_head(policy: TensorDictSequential, head_type: type, user: str
+                  ) -> tuple[TensorDictSequential, list, nn.Module]:
+    """``(the modules before the head, the head's in_keys, the head)`` of a policy ending in a
+    ``head_type`` head (what a loss that calls the head itself needs); ``user`` names the
+    caller in the error raised otherwise."""
+    *front, head = policy.module
+    if not isinstance(head.module, head_type):
+        raise ValueError(f"{user} needs a policy ending in a {head_type.__name__}, this one ends in "
+                         f"{type(head.module).__name__}")
+    return TensorDictSequential(*front), list(head.in_keys), head.module
 
 
 def action_head(policy: nn.Module) -> ChunkHead:

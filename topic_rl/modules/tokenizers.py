@@ -89,6 +89,9 @@ class StateDictTokenizer(nn.Module):
             nn.init.zeros_(self.name_scale.weight)
             nn.init.zeros_(self.name_scale.bias)
         self.names: dict[str, int] = {}
+        # also return each token's name part (what an entry is, whatever its value): the
+        # key-pose head chooses frames by it
+        self.return_name_tokens = False
         self.register_buffer("name_table", torch.zeros(0, text_dim))
         # per-entry value normalisation (zero mean, unit std), fitted once per entry name
         self.register_buffer("value_mean", torch.zeros(0, max_entry_dim))
@@ -188,8 +191,11 @@ class StateDictTokenizer(nn.Module):
         projected = self.value_proj(values)
         if self.name_scale is not None:
             projected = projected * (1 + self.name_scale(names))
-        tokens = projected + self.name_proj(names)
+        name_tokens = self.name_proj(names)
+        tokens = projected + name_tokens
         mask = torch.ones(tokens.shape[:-1], dtype=torch.bool, device=tokens.device)
+        if self.return_name_tokens:
+            return tokens, mask, name_tokens.expand_as(tokens)
         return tokens, mask
 
 

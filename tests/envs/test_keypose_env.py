@@ -1,0 +1,62 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from topic_rl.envs.keypose_env import ExecutorConfig, KeyPoseEnv
+from topic_rl.envs.maniskill import ManiSkillEnv
+from topic_rl.poses import pose_distance
+
+
+def _env(max_episode_steps=100):
+    return KeyPoseEnv(ManiSkillEnv("PickCube-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose",
+                                   max_episode_steps=max_episode_steps))
+
+
+def test_executor_reaches_a_key_pose_and_counts_its_control_steps():
+    env = _env()
+    try:
+        check_env_specs(env)
+        td = env.reset(TensorDict({"episode_seed": torch.tensor(3)}, []))
+        start = env.tcp_pose()
+        target = start.clone()
+        target[:3] += torch.tensor([0.06, -0.04, 0.03])
+        td["action"] = torch.cat([target, torch.tensor([-1.0])])  # and close the gripper there
+        out = env.step(td)["next"]
+        dist, angle = pose_distance(env.tcp_pose(), target)
+        assert dist < 0.006 and angle < 0.05
+        # 8 cm at 1 cm per step, at most 8 settling steps, 6 gripper steps
+        steps = int(out["inner_steps"])
+        assert 8 + 6 <= steps <= 8 + 8 + 6
+        assert torch.allclose(out["observation", "extra", "tcp_pose"], env.tcp_pose(), atol=1e-5)
+        assert not bool(out["done"])
+    finally:
+        env.close()
+
+
+def test_inner_steps_count_toward_the_episode_limit():
+    env = _env(max_episode_steps=10)
+    try:
+        td = env.reset(TensorDict({"episode_seed": torch.tensor(0)}, []))
+        target = env.tcp_pose().clone()
+        target[:3] += torch.tensor([0.3, 0.0, 0.0])  # 30 control steps away
+        td["action"] = torch.cat([target, torch.tensor([1.0])])
+        out = env.step(td)["next"]
+        assert int(out["inner_steps"]) == 10
+        assert bool(out["truncated"]) and bool(out["done"])
+    finally:
+        env.close()
+
+
+def test_keypose_env_refuses_another_controller():
+    env = ManiSkillEnv("PickCube-v1", obs_mode="state_dict", control_mode="pd_joint_pos")
+    try:
+        with pytest.raises(ValueError, match="pd_ee_delta_pose"):
+            KeyPoseEnv(env)
+    finally:
+        env.close()
+
+
+def test_executor_config_is_checked():
+    with pytest.raises(ValueError, match="max_step_m"):
+        ExecutorConfig(max_step_m=0)

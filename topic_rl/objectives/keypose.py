@@ -1,0 +1,120 @@
+"""BC for the key-pose head: a mixture-of-experts pose loss, a nearest-frame prior, the gripper.
+
+For each of the next ``K`` demo key poses (``action_chunk [*B, K, 8]``, padded ones masked by
+``action_is_pad``) the :class:`~topic_rl.modules.keypose_head.KeyPoseHead` proposes one tcp
+target per (anchor, frame) pair. The pose loss is the negative log-likelihood of a mixture
+whose components are those candidates: ``-tau * log sum_af p(a) p(f) exp(-err_af / tau)``
+(``err`` in cm plus the rotation error), so training settles on one frame and one anchor per
+phase instead of averaging several, and inference takes the most likely pair.
+
+With one demo every frame explains the key pose (some offset always fits), so the choice is
+a prior's: ``near_weight`` charges each frame its distance (cm) from the target, the world
+and tcp frames ``world_penalty`` metres more (PushCube's goals lie beside the world origin;
+the tcp is always near the pose it just reached), a frame that turns with its object
+``rotating_penalty`` metres more than the same position with the world's axes, and
+``anchor_weight`` charges moving a held object rather than the tcp. With many demos the data
+outweighs both. The gripper command is a binary cross-entropy (open > 0).
+
+Training batches are augmented as PerAct's are: every sample's scene (each pose-valued
+entry, the tcp's too, and its key-pose targets) is shifted by one random translation of up
+to ``translate`` metres per axis (z a quarter of it), so the head learns to choose frames
+and offsets that do not depend on where things are; relative entries (``tcp_to_obj_pos``)
+and the joint state are left as they are.
+
+Example:
+    >>> loss = KeyPoseLoss(policy)  # doctest: +SKIP
+    >>> loss(batch)["loss_bc"].backward()  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.objectives import LossModule
+
+from topic_rl.modules.keypose_head import KeyPoseHead, is_frame_entry, keypose_errors
+from topic_rl.modules.policy import split_at_head
+
+ACTION_KEY = "action_chunk"
+PAD_KEY = "action_is_pad"
+
+
+class KeyPoseLoss(LossModule):
+    """BC loss of a policy ending in a :class:`KeyPoseHead` (see module docstring). Writes
+    ``loss_bc`` (the sum of the terms, what the trainer minimises) and each term."""
+
+    def __init__(self, policy: TensorDictSequential, *, tau: float = 1.0, rot_weight: float = 1.0,
+                 near_weight: float = 0.05, world_penalty: float = 0.2, rotating_penalty: float = 0.01,
+                 anchor_weight: float = 0.5, gripper_weight: float = 1.0, translate: float = 0.1):
+        super().__init__()
+        self.front, self.head_in_keys, self.head = split_at_head(policy, KeyPoseHead, "KeyPoseLoss")
+        self.tau, self.rot_weight = tau, rot_weight
+        self.near_weight, self.world_penalty = near_weight, world_penalty
+        self.rotating_penalty = rotating_penalty
+        self.translate = translate
+        self.anchor_weight, self.gripper_weight = anchor_weight, gripper_weight
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        tensordict = tensordict.clone(False)
+        if self.translate > 0 and self.training:
+            translate_scene(tensordict, self.translate)
+        td = self.front(tensordict)
+        dist = self.head.distribution(*(td.get(k) for k in self.head_in_keys))
+        target = td.get(ACTION_KEY).float()  # [*B, K, 8]
+        valid = ~td.get(PAD_KEY) if PAD_KEY in td.keys() else torch.ones(target.shape[:-1], dtype=torch.bool)
+        valid = valid.to(target.dtype)
+        denom = valid.sum().clamp_min(1.0)
+
+        err = keypose_errors(dist["candidates"], target[..., None, None, :7], self.rot_weight)  # [*B, K, A, F1]
+        joint = dist["anchor_logp"].unsqueeze(-1) + dist["frame_logp"].unsqueeze(-2)
+        pose = -self.tau * torch.logsumexp((joint - err / self.tau).flatten(-2), -1)  # [*B, K]
+        loss_pose = (pose * valid).sum() / denom
+
+        # nearest-frame prior on the frame pointer
+        frames = dist["frames"]  # [*B, F1, 7], the world first
+        d = (frames[..., None, :, :3] - target[..., None, :3]).norm(dim=-1) / 0.01  # [*B, K, F1]
+        # the world and the tcp are no objects: the tcp is always near the pose it just reached
+        d[..., 0] = d[..., 0] + self.world_penalty / 0.01
+        for i in dist["tcp_frames"]:
+            d[..., i] = d[..., i] + self.world_penalty / 0.01
+        # between an object's pose and its position with the world's axes (one demo fits
+        # both), prefer the axes that do not turn with the object
+        for i in dist["rotating_frames"]:
+            d[..., i] = d[..., i] + self.rotating_penalty / 0.01
+        near = (dist["frame_logp"].exp() * d).sum(-1)
+        loss_near = self.near_weight * (near * valid).sum() / denom
+        # prefer moving the tcp over moving an object
+        tcp_p = dist["anchor_logp"][..., 0].exp()
+        loss_anchor = self.anchor_weight * ((1 - tcp_p) * valid).sum() / denom
+
+        grip = F.binary_cross_entropy_with_logits(dist["gripper_logit"], (target[..., 7] > 0).to(target.dtype),
+                                                  reduction="none")
+        loss_gripper = self.gripper_weight * (grip * valid).sum() / denom
+        total = loss_pose + loss_near + loss_anchor + loss_gripper
+        return TensorDict({"loss_bc": total, "loss_pose": loss_pose.detach(), "loss_near": loss_near.detach(),
+                           "loss_anchor": loss_anchor.detach(), "loss_gripper": loss_gripper.detach()},
+                          batch_size=[])
+
+
+def translate_scene(td: TensorDictBase, scale: float, generator: torch.Generator | None = None) -> None:
+    """Shift each sample's pose-valued observation entries and key-pose targets by one random
+    translation (in place on ``td``'s entries, which are replaced, not written into)."""
+    obs = td.get("observation")
+    batch = obs.batch_size
+    shift = (torch.rand(*batch, 3, generator=generator) * 2 - 1) * scale
+    shift[..., 2] *= 0.25
+    obs = obs.clone(False)
+    for key in obs.keys(include_nested=True, leaves_only=True):
+        key = (key,) if isinstance(key, str) else tuple(key)
+        value = obs.get(key)
+        numel = value.reshape(*batch, -1).shape[-1]
+        if is_frame_entry(key, numel):
+            obs.set(key, torch.cat([value[..., :3] + shift.to(value.dtype), value[..., 3:]], -1))
+    td.set("observation", obs)
+    target = td.get(ACTION_KEY)
+    td.set(ACTION_KEY, torch.cat([target[..., :3] + shift.unsqueeze(-2), target[..., 3:]], -1))

@@ -1,0 +1,103 @@
+"""Rigid poses as tensors ``[..., 7]`` = position (3) + quaternion (4, wxyz, SAPIEN's order).
+
+The rotation algebra is pytorch3d's, as shipped in ``pytorch_kinematics`` (a dependency of
+ManiSkill): quaternions wxyz, matrices acting on column vectors. What is here composes
+poses, measures their distance and interpolates between them, the few operations key frames,
+the key-pose head and the key-pose executor share.
+
+Example:
+    >>> import torch
+    >>> from topic_rl.poses import pose_inv, pose_mul
+    >>> a = torch.tensor([0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 1.0])  # 180 degrees about z
+    >>> pose_mul(a, pose_inv(a)).round(decimals=6)
+    tensor([0., 0., 0., 1., 0., 0., 0.])
+"""
+
+from __future__ import annotations
+
+import torch
+from pytorch_kinematics.transforms import rotation_conversions as rc
+
+IDENTITY = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+
+
+def identity_pose(*batch: int, like: torch.Tensor | None = None) -> torch.Tensor:
+    """Identity poses ``[*batch, 7]``."""
+    out = torch.tensor(IDENTITY)
+    if like is not None:
+        out = out.to(like)
+    return out.expand(*batch, 7).clone()
+
+
+def standardize(q: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions with a non-negative real part (q and -q are one rotation)."""
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return rc.standardize_quaternion(q)
+
+
+def pose_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a * b``: the pose ``b`` (given in ``a``'s frame) in ``a``'s parent frame."""
+    p = a[..., :3] + rc.quaternion_apply(a[..., 3:], b[..., :3])
+    q = rc.quaternion_multiply(a[..., 3:], b[..., 3:])
+    return torch.cat([p, q], -1)
+
+
+def pose_inv(a: torch.Tensor) -> torch.Tensor:
+    """``a^-1``."""
+    q = rc.quaternion_invert(a[..., 3:])
+    return torch.cat([-rc.quaternion_apply(q, a[..., :3]), q], -1)
+
+
+def quat_angle(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle (radians, in [0, pi]) between two rotations."""
+    dot = (q1 * q2).sum(-1).abs().clamp(max=1.0)
+    return 2 * torch.acos(dot)
+
+
+def pose_distance(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(position distance in metres, rotation angle in radians) between poses."""
+    return (a[..., :3] - b[..., :3]).norm(dim=-1), quat_angle(a[..., 3:], b[..., 3:])
+
+
+def slerp(q1: torch.Tensor, q2: torch.Tensor, t: torch.Tensor | float) -> torch.Tensor:
+    """Spherical linear interpolation from ``q1`` (t = 0) to ``q2`` (t = 1), the short way."""
+    t = torch.as_tensor(t, dtype=q1.dtype, device=q1.device)
+    dot = (q1 * q2).sum(-1, keepdim=True)
+    q2 = torch.where(dot < 0, -q2, q2)
+    dot = dot.abs().clamp(max=1.0)
+    theta = torch.acos(dot)
+    sin = torch.sin(theta)
+    t = t.unsqueeze(-1) if t.dim() == q1.dim() - 1 and t.dim() else t
+    small = sin < 1e-6
+    w1 = torch.where(small, 1 - t, torch.sin((1 - t) * theta) / sin.clamp_min(1e-12))
+    w2 = torch.where(small, t, torch.sin(t * theta) / sin.clamp_min(1e-12))
+    return standardize(w1 * q1 + w2 * q2)
+
+
+def interpolate_pose(a: torch.Tensor, b: torch.Tensor, t: torch.Tensor | float) -> torch.Tensor:
+    """The straight-line pose from ``a`` (t = 0) to ``b`` (t = 1): linear position, slerp rotation."""
+    t = torch.as_tensor(t, dtype=a.dtype, device=a.device)
+    p = a[..., :3] + (b[..., :3] - a[..., :3]) * (t.unsqueeze(-1) if t.dim() else t)
+    return torch.cat([p, slerp(a[..., 3:], b[..., 3:], t)], -1)
+
+
+def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    return rc.quaternion_to_matrix(q)
+
+
+def matrix_to_quat(m: torch.Tensor) -> torch.Tensor:
+    return standardize(rc.matrix_to_quaternion(m))
+
+
+def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+    """Zhou et al.'s continuous 6-D rotation representation -> rotation matrix."""
+    return rc.rotation_6d_to_matrix(d6)
+
+
+def matrix_to_rotation_6d(m: torch.Tensor) -> torch.Tensor:
+    return rc.matrix_to_rotation_6d(m)
+
+
+def matrix_to_euler_xyz(m: torch.Tensor) -> torch.Tensor:
+    """XYZ Euler angles, the convention of ManiSkill's end-effector pose controllers."""
+    return rc.matrix_to_euler_angles(m, "XYZ")

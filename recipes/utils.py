@@ -52,7 +52,8 @@ def make_targets(cfg):
     from topic_rl.data.buffers import ActionTargets
 
     if cfg.policy.get("action", "dense") == "keypose":
-        return ActionTargets("keypose", cfg.policy.get("keyposes", 1))
+        return ActionTargets("keypose", cfg.policy.get("keyposes", 1),
+                             samples=cfg.policy.get("keypose_samples", "all"))
     return ActionTargets("dense", cfg.policy.horizon)
 
 

@@ -8,6 +8,14 @@ first reset) is timed apart from stepping; steps/s counts env steps of all worke
 Last line: JSON figures.
 
     python tools/bench_eval.py [--suite envs/mini.yaml] [--task PushCube] [--episodes 10]
+
+``--actions`` instead compares the two action spaces on the serial backend, rounds
+alternating: dense chunks (4 actions per query, temporal ensembling off) against key poses
+(one query per key pose, :class:`~topic_rl.envs.keypose_env.KeyPoseEnv`), both policies
+untrained, so both run every episode to the time limit: env steps/s and episodes/s each, and
+their ratio.
+
+    python tools/bench_eval.py --actions --task PickCube --episodes 10
 """
 
 from __future__ import annotations
@@ -29,8 +37,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--temporal-ensemble", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--actions", action="store_true", help="key poses against dense chunks (serial)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.actions:
+        return compare_actions(args)
 
     from topic_rl.envs import load_suite
     from topic_rl.envs.factory import make_env
@@ -80,6 +91,45 @@ def main() -> None:
         "startup_s_serial": round(statistics.median(startup["serial"]), 2),
         "parallel_over_serial": round(statistics.median(rates["parallel"]) / statistics.median(rates["serial"]), 3),
     }
+    print(json.dumps(out))
+
+
+def compare_actions(args) -> None:
+    from topic_rl.envs import load_suite
+    from topic_rl.envs.factory import make_env
+    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.modules.policy import make_policy
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    suite = load_suite(args.suite)
+    task = suite.task(args.task)
+    env = make_env(task, suite)
+    keys = env.reset()["observation"].keys(True, True)
+    env.close()
+    encoder = FrozenTextEncoder()
+    policies, configs = {}, {}
+    for action, horizon, stride in (("dense", 16, 4), ("keypose", 1, 1)):
+        torch.manual_seed(0)
+        policies[action] = make_policy(suite.instructions, encoder, keys, action_dim=suite.action_dim,
+                                       horizon=horizon, action=action).eval()
+        configs[action] = EvalConfig(num_workers=2, backend="serial", progress=False, temporal_ensemble=False,
+                                     steps_per_chunk=stride, action=action)
+    seeds = list(range(task.eval_seed, task.eval_seed + args.episodes))
+    steps = {a: [] for a in policies}
+    episodes = {a: [] for a in policies}
+    for _ in range(args.rounds):
+        for action, policy in policies.items():
+            evaluator = Evaluator(suite, configs[action])
+            t0 = time.perf_counter()
+            evaluator.run_episodes(policy, task, seeds)
+            total = time.perf_counter() - t0 - evaluator.startup_s
+            steps[action].append(evaluator.steps / total)
+            episodes[action].append(len(seeds) / total)
+    med = {a: statistics.median(v) for a, v in steps.items()}
+    out = {"task": task.name, "episodes": args.episodes,
+           **{f"steps_per_s_{a}": round(v, 1) for a, v in med.items()},
+           **{f"episodes_per_s_{a}": round(statistics.median(v), 3) for a, v in episodes.items()},
+           "keypose_over_dense_steps_ratio": round(med["keypose"] / med["dense"], 3)}
     print(json.dumps(out))
 
 

@@ -7,10 +7,17 @@ scene), under the task's episode limit, ``success_once`` over every control step
 key-pose policy can reach at best with this executor; where it falls short, the executor
 (or the key frames) is the limit, not the policy.
 
+A second replay closes the loop on the held object: after the grasp, each key pose is
+turned into the tcp pose that puts the object, as it now sits in the hand, at its demo pose,
+and re-sent ``--refine`` times with the object's pose read again each time (what the head's
+object anchor does at every query). Insertions need it: the object is never held exactly
+as in the demo.
+
     python tools/bench_keyposes.py --suite envs/mini.yaml --demos 20
 
-The last line is JSON: ``executor_success`` {task: rate}, ``keyframes_per_demo`` {task:
-mean}, ``steps_ratio`` {task: replay control steps / demo steps}.
+The last line is JSON: ``executor_success`` {task: rate} (open loop),
+``executor_success_closed_loop``, ``keyframes_per_demo`` {task: mean}, ``steps_ratio`` {task:
+open-loop replay control steps / demo steps}.
 """
 
 from __future__ import annotations
@@ -29,20 +36,67 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 
 
-def replay(env, poses: torch.Tensor, seed: int, extra_holds: int = 3) -> tuple[bool, int]:
-    """Play ``poses`` from ``seed``; then hold the last one up to ``extra_holds`` more times."""
+def replay(env, poses: torch.Tensor, seed: int, extra_holds: int = 3, held: list | None = None,
+           refine: int = 0) -> tuple[bool, int]:
+    """Play ``poses`` from ``seed``; then hold the last one up to ``extra_holds`` more times.
+
+    ``held`` (closed loop on the held object): per key pose ``None`` (send it as it is) or
+    ``(entry key, the object's demo pose there)``: the tcp target is then where the tcp must
+    be for the object, *as it now sits in the hand*, to reach its demo pose, read again from
+    the observation and sent again ``refine`` more times (RVT-2's coarse-to-fine, in time)."""
+    from topic_rl.poses import pose_inv, pose_mul
+
     td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, []))
     success, steps = False, 0
-    plan = list(poses) + [poses[-1]] * extra_holds
-    for pose in plan:
-        td["action"] = pose
-        out = env.step(td)["next"]
-        success |= bool(out["success"])
-        steps += int(out["inner_steps"])
-        if bool(out["done"]) or success:
-            break
-        td = out
+    plan = [(p, None if held is None else held[i]) for i, p in enumerate(poses)]
+    plan += [plan[-1]] * extra_holds
+    for pose, hold in plan:
+        for _ in range(1 + (refine if hold is not None else 0)):
+            action = pose
+            if hold is not None:
+                key, demo_obj = hold
+                obs = td["observation"]
+                tcp, obj = obs["extra", "tcp_pose"], obs.get(key)
+                target = pose_mul(pose_mul(demo_obj, pose_inv(obj)), tcp)
+                action = torch.cat([target, pose[7:]])
+            td["action"] = action
+            out = env.step(td)["next"]
+            success |= bool(out["success"])
+            steps += int(out["inner_steps"])
+            if bool(out["done"]) or success:
+                return success, steps
+            td = out
     return success, steps
+
+
+GRASP_REACH = 0.05  # m: an object farther from the tcp where the gripper closes is not held
+
+
+def held_objects(ep, frames: list[int]) -> list:
+    """Per key frame, the object the gripper holds there (the full-pose object entry nearest
+    the tcp where the gripper last closed) and its demo pose; ``None`` while nothing is held."""
+    from topic_rl.modules.keypose_head import frame_layout
+
+    layout = frame_layout(ep["observation"][:1], max_entry_dim=32)
+    objects = [k for k, full in zip(layout.keys, layout.full_pose) if full and k != ("extra", "tcp_pose")]
+    grip = ep["action"][:, -1]
+    obs = lambda i: ep["observation"][i] if i < len(ep) else ep["next", "observation"][len(ep) - 1]  # noqa: E731
+    out, key = [], None
+    for i in frames:
+        g = float(grip[min(i, len(ep) - 1)])
+        if g < 0 and objects:
+            if key is None:  # the grasp: the object nearest the tcp, if it is within reach
+                o = obs(i)
+                dist = {e: float((o.get(e)[:3] - o["extra", "tcp_pose"][:3]).norm()) for e in objects}
+                nearest = min(dist, key=dist.get)
+                key = nearest if dist[nearest] < GRASP_REACH else None  # PushCube closes far from the cube
+                out.append(None)  # the grasp itself is a tcp pose
+                continue
+            out.append((key, obs(i).get(key).float()))
+        else:
+            key = None
+            out.append(None)
+    return out
 
 
 def main(argv=None) -> int:
@@ -51,6 +105,8 @@ def main(argv=None) -> int:
     parser.add_argument("--tasks", nargs="*", help="only these tasks (default: every task with cached demos)")
     parser.add_argument("--demos", type=int, default=20, help="demos replayed per task (at most its count)")
     parser.add_argument("--cache", type=Path, default=None)
+    parser.add_argument("--refine", type=int, default=3,
+                        help="closed loop on the held object: re-sends per key pose (0: that column is skipped)")
     args = parser.parse_args(argv)
 
     from topic_rl.data.buffers import ActionTargets
@@ -64,9 +120,11 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     suite = load_suite(args.suite)
     tasks = [suite.task(t) for t in args.tasks] if args.tasks else list(suite.tasks)
-    figures = {"executor_success": {}, "keyframes_per_demo": {}, "steps_ratio": {}}
-    print("| task | rule | key frames per demo (min-max) | replay success | control steps, replay / demo |")
-    print("| --- | --- | --- | --- | --- |")
+    figures = {"executor_success": {}, "executor_success_closed_loop": {}, "keyframes_per_demo": {},
+               "steps_ratio": {}}
+    print("| task | rule | key frames per demo (min-max) | replay success, open loop | closed loop on the held "
+          "object | control steps, open-loop replay / demo |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for task in tasks:
         try:
             demos = load_demos(demo_entry(task, args.cache))
@@ -79,7 +137,7 @@ def main(argv=None) -> int:
         env = make_env(task, suite, executor=ExecutorConfig())
         starts, lengths = episode_bounds(demos)
         n = min(args.demos, len(starts))
-        counts, wins, replay_steps, demo_steps = [], 0, 0, 0
+        counts, wins, closed, replay_steps, demo_steps = [], 0, 0, 0, 0
         t0 = time.time()
         try:
             for s, length in zip(starts[:n].tolist(), lengths[:n].tolist()):
@@ -88,16 +146,21 @@ def main(argv=None) -> int:
                 counts.append(len(frames))
                 ok, steps = replay(env, poses, int(ep["seed"][0]))
                 wins += ok
+                if args.refine:
+                    closed += replay(env, poses, int(ep["seed"][0]), held=held_objects(ep, frames),
+                                     refine=args.refine)[0]
                 replay_steps += steps
                 demo_steps += length
         finally:
             env.close()
         rate = wins / max(n, 1)
         figures["executor_success"][task.name] = round(rate, 4)
+        figures["executor_success_closed_loop"][task.name] = round(closed / max(n, 1), 4) if args.refine else None
         figures["keyframes_per_demo"][task.name] = round(sum(counts) / max(n, 1), 2)
         figures["steps_ratio"][task.name] = round(replay_steps / max(demo_steps, 1), 3)
         print(f"| {task.name} | {task.keyframes} | {sum(counts) / max(n, 1):.1f} ({min(counts)}-{max(counts)}) | "
-              f"{wins}/{n} | {replay_steps / max(demo_steps, 1):.2f} | ({time.time() - t0:.0f} s)")
+              f"{wins}/{n} | {f'{closed}/{n}' if args.refine else '-'} | {replay_steps / max(demo_steps, 1):.2f} | "
+              f"({time.time() - t0:.0f} s)")
     print(json.dumps(figures))
     return 0
 

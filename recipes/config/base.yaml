@@ -11,6 +11,7 @@ policy:
   action: keypose        # keypose: the next key end-effector pose(s), reached by the executor (SPEC 2) | dense: H-step action chunks (the baseline)
   keyposes: 1            # K: key poses predicted per query (keypose; the executor reaches the first)
   keypose_prototypes: 64 # learned offsets the key-pose head mixes
+  keypose_samples: arrivals  # keypose: train on the observations the policy is queried from (arrivals) | all steps (BENCHMARKS.md)
   horizon: 16            # dense: H, actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
   max_tokens: 16         # m: language tokens per instruction
   max_entry_dim: 32

@@ -60,3 +60,19 @@ def test_keypose_env_refuses_another_controller():
 def test_executor_config_is_checked():
     with pytest.raises(ValueError, match="max_step_m"):
         ExecutorConfig(max_step_m=0)
+
+
+def test_executor_follows_a_scene_rebuilt_on_reset():
+    """PegInsertionSide rebuilds its scene (a new agent and controllers) on every reset."""
+    env = KeyPoseEnv(ManiSkillEnv("PegInsertionSide-v1", obs_mode="state_dict",
+                                  control_mode="pd_ee_delta_pose"))
+    try:
+        for seed in (0, 1):
+            td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, []))
+            target = env.tcp_pose().clone()
+            target[:3] += torch.tensor([0.0, 0.05, 0.03])
+            td["action"] = torch.cat([target, torch.tensor([1.0])])
+            out = env.step(td)["next"]
+            assert pose_distance(out["observation", "extra", "tcp_pose"], target)[0] < 0.006
+    finally:
+        env.close()

@@ -171,7 +171,10 @@ def test_checkpoints_and_the_base_evaluation_match_by_suite_content_not_path(tin
     assert not fingerprints_match({**legacy, "suite": str(copy.with_name("other.yaml"))}, current, tiny_suite_path)
 
 
-@pytest.mark.parametrize("method", ["finetune", "replay", "ewc", "sprompts", "tsp", "topic", "joint"])
+# three methods cover the key-pose code paths (plain, S-Prompts' keyed heads, TOPIC's per-task
+# weights and merge); the other four run with -m slow, to keep the default suite's time
+@pytest.mark.parametrize("method", ["finetune", "sprompts", "topic",
+                                    *(pytest.param(m, marks=pytest.mark.slow) for m in ("replay", "ewc", "tsp", "joint"))])
 def test_every_method_runs_on_key_pose_actions(method, tiny_suite, demo_cache, encoder, tmp_path_factory):
     base = tmp_path_factory.getbasetemp() / "shared_keypose_base"
     out = tmp_path_factory.mktemp(f"keypose-{method}")

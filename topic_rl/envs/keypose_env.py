@@ -92,8 +92,7 @@ class KeyPoseEnv(EnvBase):
         super().__init__(device=env.device, batch_size=env.batch_size)
         self.env, self.cfg = env, cfg or ExecutorConfig()
         self.env_id, self.max_episode_steps = env.env_id, env.max_episode_steps
-        arm = env.base_env.agent.controller.controllers["arm"]
-        self._arm = arm
+        arm = self._arm
         self._pos_scale = float(torch.as_tensor(arm.config.pos_upper).max())
         self._rot_scale = float(arm.config.rot_lower)  # ManiSkill scales rotations by rot_lower (signed)
         self._has_gripper = env.native_action_dim >= 7
@@ -107,6 +106,12 @@ class KeyPoseEnv(EnvBase):
         self.done_spec = env.done_spec.clone()
 
     # ------------------------------------------------------------------ poses
+    @property
+    def _arm(self):
+        # looked up every time: tasks that rebuild their scene on reset (PegInsertionSide's
+        # random peg sizes) build a new agent and controllers with it
+        return self.env.base_env.agent.controller.controllers["arm"]
+
     def tcp_pose(self) -> torch.Tensor:
         """The controlled link's world pose ``[7]``."""
         return self._arm.ee_pose.raw_pose[0].float()

@@ -1,0 +1,82 @@
+"""One task learned alone from a few demos with the key-pose policy, from scratch.
+
+No base session and no continual method: the policy (the recipes' architecture and
+``policy.action=keypose``) is trained on the first ``--shots`` cached demos of one task and
+evaluated from the task's evaluation seeds. What the key-pose head and executor can learn
+from that many demos by themselves, to set the FSAIL sessions' numbers against.
+
+    python tools/bench_keypose_shots.py --suite envs/mini.yaml --task StackCube --shots 5
+
+The last line is JSON: ``success``, ``shots``, ``steps``, ``train_s``, ``eval_s``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", required=True)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--shots", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=300, help="BC steps")
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--samples", default="arrivals", choices=["arrivals", "all"])
+    parser.add_argument("--obs-noise", type=float, default=0.1)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization
+    from topic_rl.data.buffers import ActionTargets, SessionReplayBuffers, select_episodes
+    from topic_rl.data.generate import demo_entry
+    from topic_rl.data.store import load_demos
+    from topic_rl.envs import load_suite
+    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.modules.policy import make_policy
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    torch.set_num_threads(1)
+    suite = load_suite(args.suite)
+    task = suite.task(args.task)
+    demos = select_episodes(load_demos(demo_entry(task)), list(range(args.shots)))
+    buffers = SessionReplayBuffers(ActionTargets("keypose", 1, samples=args.samples),
+                                   action_dim=suite.action_dim, seed=args.seed)
+    part = buffers.add_session(0, {task.name: demos}, {task.name: task.instruction_id},
+                               keyframe_rules={task.name: task.keyframes})
+    encoder = FrozenTextEncoder()
+    torch.manual_seed(args.seed)
+    policy = make_policy(suite.instructions, encoder, [], action_dim=suite.action_dim, horizon=1,
+                         action="keypose", obs_noise=args.obs_noise)
+    fit_normalization(policy, part, encoder, actions=True)
+    t0 = time.time()
+    BCTrainer(policy, BCConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=50,
+                               progress=False)).fit(part)
+    train_s = time.time() - t0
+    evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2, backend="serial",
+                                            steps_per_chunk=1, temporal_ensemble=False, action="keypose",
+                                            progress=False))
+    t0 = time.time()
+    success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
+    out = {"task": task.name, "shots": args.shots, "samples": args.samples, "steps": args.steps,
+           "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
+           "eval_s": round(time.time() - t0, 1)}
+    print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -171,10 +171,10 @@ def test_checkpoints_and_the_base_evaluation_match_by_suite_content_not_path(tin
     assert not fingerprints_match({**legacy, "suite": str(copy.with_name("other.yaml"))}, current, tiny_suite_path)
 
 
-# three methods cover the key-pose code paths (plain, S-Prompts' keyed heads, TOPIC's per-task
-# weights and merge); the other four run with -m slow, to keep the default suite's time
-@pytest.mark.parametrize("method", ["finetune", "sprompts", "topic",
-                                    *(pytest.param(m, marks=pytest.mark.slow) for m in ("replay", "ewc", "tsp", "joint"))])
+# TOPIC covers the most of the key-pose code paths (prompts, per-task weights, the merge);
+# the other six run with -m slow, to keep the default suite's time
+@pytest.mark.parametrize("method", ["topic", *(pytest.param(m, marks=pytest.mark.slow) for m in
+                                               ("finetune", "sprompts", "replay", "ewc", "tsp", "joint"))])
 def test_every_method_runs_on_key_pose_actions(method, tiny_suite, demo_cache, encoder, tmp_path_factory):
     base = tmp_path_factory.getbasetemp() / "shared_keypose_base"
     out = tmp_path_factory.mktemp(f"keypose-{method}")
@@ -182,5 +182,5 @@ def test_every_method_runs_on_key_pose_actions(method, tiny_suite, demo_cache, e
     saved = json.loads((out / "results.json").read_text())
     assert saved["complete"] and saved["method"] == method
     assert saved["config"] is None and result["acc_matrix"] == saved["acc_matrix"]
-    # the key-pose evaluation is not the dense one's: the shared base evaluation is its own
-    assert json.loads((base / "eval.json").read_text())["fingerprint"]["eval"]["action"] == "keypose"
+    # the key-pose evaluation is not the dense one's: a checkpoint of one is not resumed as the other
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["fingerprint"]["eval"]["action"] == "keypose"

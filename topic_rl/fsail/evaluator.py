@@ -74,7 +74,6 @@ class EvalConfig:
         if self.num_workers < 1:
             raise ValueError(f"eval.num_workers must be at least 1, got {self.num_workers}")
 
-
     def executor_config(self):
         """The :class:`~topic_rl.envs.keypose_env.ExecutorConfig` key poses are reached with
         (``None`` for dense actions)."""

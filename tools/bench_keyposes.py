@@ -69,9 +69,6 @@ def replay(env, poses: torch.Tensor, seed: int, extra_holds: int = 3, held: list
     return success, steps
 
 
-GRASP_REACH = 0.05  # m: an object farther from the tcp where the gripper closes is not held
-
-
 def held_objects(ep, frames: list[int]) -> list:
     """Per key frame, the object the gripper holds there (the full-pose object entry nearest
     the tcp where the gripper last closed) and its demo pose; ``None`` while nothing is held."""
@@ -85,11 +82,9 @@ def held_objects(ep, frames: list[int]) -> list:
     for i in frames:
         g = float(grip[min(i, len(ep) - 1)])
         if g < 0 and objects:
-            if key is None:  # the grasp: the object nearest the tcp, if it is within reach
+            if key is None:  # the grasp: the object nearest the tcp (a push's cube counts too)
                 o = obs(i)
-                dist = {e: float((o.get(e)[:3] - o["extra", "tcp_pose"][:3]).norm()) for e in objects}
-                nearest = min(dist, key=dist.get)
-                key = nearest if dist[nearest] < GRASP_REACH else None  # PushCube closes far from the cube
+                key = min(objects, key=lambda e: float((o.get(e)[:3] - o["extra", "tcp_pose"][:3]).norm()))
                 out.append(None)  # the grasp itself is a tcp pose
                 continue
             out.append((key, obs(i).get(key).float()))

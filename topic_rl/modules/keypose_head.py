@@ -69,6 +69,13 @@ def is_frame_entry(key: tuple[str, ...], numel: int) -> bool:
     return name.endswith("_pos") and numel == 3 and "_to_" not in name
 
 
+def refuse_cameras() -> None:
+    """Key poses from camera observations need a head over image heatmaps (RVT's), not built."""
+    raise NotImplementedError("the key-pose head reads its frames from state entries; camera "
+                              "observations need a head over image heatmaps (not built): use "
+                              "state_dict observations with policy.action=keypose")
+
+
 @dataclass
 class FrameLayout:
     """Where an observation's frames are: their keys, token positions and kinds."""
@@ -83,9 +90,7 @@ def frame_layout(observation: TensorDictBase, max_entry_dim: int) -> FrameLayout
     """The frames of ``observation`` in the order :class:`StateDictTokenizer` makes tokens."""
     obs = observation.exclude(*IMAGE_GROUPS)
     if len(obs.keys()) != len(observation.keys()):
-        raise NotImplementedError("the key-pose head reads its frames from state entries; camera "
-                                  "observations need a head over image heatmaps (not built): use "
-                                  "state_dict observations with policy.action=keypose")
+        refuse_cameras()
     keys, index, full, pos = [], [], [], 0
     for key in sorted(obs.keys(include_nested=True, leaves_only=True)):
         key = (key,) if isinstance(key, str) else tuple(key)

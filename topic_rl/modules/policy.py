@@ -28,7 +28,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 
 from topic_rl.modules.heads import HEADS, ChunkActionHead, ChunkHead, DiffusionChunkHead
-from topic_rl.modules.keypose_head import KeyPoseHead
+from topic_rl.modules.keypose_head import KeyPoseHead, refuse_cameras
 from topic_rl.modules.text import FrozenTextEncoder, InstructionTable
 from topic_rl.modules.tokenizers import LanguageProjection, RGBDTokenizer, StateDictTokenizer
 from topic_rl.modules.transformer import MultiViewTransformer
@@ -88,9 +88,7 @@ def make_policy(
     if head not in HEADS:
         raise ValueError(f"policy head must be one of {HEADS}, got {head!r}")
     if cameras and action == "keypose":
-        raise NotImplementedError("the key-pose head reads its frames from state entries; camera "
-                                  "observations need a head over image heatmaps (not built): use "
-                                  "state_dict observations with policy.action=keypose")
+        refuse_cameras()
     if cameras:
         tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim,
                                   obs_noise=obs_noise, value_mixing=state_value_mixing)

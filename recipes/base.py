@@ -42,10 +42,12 @@ def main(cfg: DictConfig) -> None:
     from topic_rl.data.buffers import build_session_buffers
     from topic_rl.fsail.evaluator import Evaluator
     from topic_rl.io import atomic_write_text
+    from topic_rl.logs import library_logs_to
     from topic_rl.modules.text import FrozenTextEncoder
 
     torch.set_num_threads(1)
     out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    library_logs_to(out / "library.log")  # ManiSkill's per-env warnings: not the user's to act on
     suite = make_suite(cfg.suite)
     buffers = build_session_buffers(suite, shots=max(suite.shots), horizon=make_targets(cfg),
                                     seed=cfg.seed)

@@ -46,10 +46,12 @@ def run(cfg: DictConfig) -> float:
     from topic_rl.fsail.evaluator import Evaluator
     from topic_rl.fsail.runner import run_fsail
     from topic_rl.fsail.stream import FSAILStream
+    from topic_rl.logs import library_logs_to
     from topic_rl.modules.text import FrozenTextEncoder
 
     torch.set_num_threads(1)
     out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    library_logs_to(out / "library.log")  # ManiSkill's per-env warnings: not the user's to act on
     full_suite = make_suite(cfg.suite)
     suite = full_suite.with_base_tasks(cfg.base_tasks) if cfg.get("base_tasks") else full_suite
     encoder = FrozenTextEncoder()

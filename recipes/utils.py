@@ -42,8 +42,20 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        diffusion_sample_steps=cfg.policy.get("diffusion_sample_steps", 10),
                        dropout=cfg.policy.get("dropout", 0.0),
                        state_value_mixing=cfg.policy.get("state_value_mixing", "add"),
+                       positions=cfg.policy.get("positions", "world"),
                        action=action, keypose_prototypes=cfg.policy.get("keypose_prototypes", 64),
-                       keypose_anchors=cfg.policy.get("keypose_anchors", True))
+                       keypose_anchors=cfg.policy.get("keypose_anchors", True),
+                       keypose_offsets=cfg.policy.get("keypose_offsets", "mix"),
+                       keypose_min_move=_min_move(cfg.policy.get("keypose_min_move")))
+
+
+def _min_move(value):
+    """``policy.keypose_min_move``: ``[metres, radians]`` or null."""
+    if value is None:
+        return None
+    if len(value) != 2:
+        raise ValueError(f"policy.keypose_min_move must be [metres, radians] or null, got {list(value)}")
+    return float(value[0]), float(value[1])
 
 
 def make_targets(cfg):

@@ -1,11 +1,17 @@
-"""One task learned alone from a few demos with the key-pose policy, from scratch.
+"""One task learned from a few demos with the key-pose policy: from scratch, or as an FSAIL
+session's plain fine-tuning does it, from a trained base session.
 
-No base session and no continual method: the policy (the recipes' architecture and
-``policy.action=keypose``) is trained on the first ``--shots`` cached demos of one task and
-evaluated from the task's evaluation seeds. What the key-pose head and executor can learn
-from that many demos by themselves, to set the FSAIL sessions' numbers against.
+No continual method: the policy (the recipes' architecture and ``policy.action=keypose``) is
+trained on the first ``--shots`` cached demos of one task and evaluated from the task's
+evaluation seeds. From scratch (the default) it measures what the key-pose head and executor
+learn from that many demos by themselves; with ``--base-policy`` (a shared base session's
+``policy.pt``, as ``recipes/fsail.py`` writes it under ``<out_root>/base/``) every weight
+starts from the base session, as fine-tuning's session does: the diagonal of the accuracy
+matrix for one task, without the rest of the run.
 
     python tools/bench_keypose_shots.py --suite envs/mini.yaml --task StackCube --shots 5
+    python tools/bench_keypose_shots.py --suite envs/mini.yaml --task StackCube --shots 5 \
+        --base-policy outputs/fsail/mini/base/seed0-<key>/policy.pt --lr 3e-4
 
 The last line is JSON: ``success``, ``shots``, ``steps``, ``train_s``, ``eval_s``.
 """
@@ -37,6 +43,17 @@ def main(argv=None) -> int:
     parser.add_argument("--samples", default="arrivals", choices=["arrivals", "all"])
     parser.add_argument("--obs-noise", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=0)
+    # the recipes' key-pose policy by default (recipes/config/fsail.yaml, policy.*)
+    parser.add_argument("--positions", default="tcp", choices=["world", "tcp"],
+                        help="the state tokenizer's positions (tcp: the scene seen from the gripper)")
+    parser.add_argument("--offsets", default="choose", choices=["mix", "choose"])
+    parser.add_argument("--min-move", type=float, nargs=2, default=[0.005, 0.05], metavar=("METRES", "RADIANS"),
+                        help="pass over candidates this close to the current tcp pose")
+    parser.add_argument("--no-min-move", dest="min_move", action="store_const", const=None,
+                        help="never pass over a candidate")
+    parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
+    parser.add_argument("--base-policy", default=None,
+                        help="a base session's policy.pt (its recipe's default policy settings): start there")
     args = parser.parse_args(argv)
 
     from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization
@@ -59,11 +76,21 @@ def main(argv=None) -> int:
     encoder = FrozenTextEncoder()
     torch.manual_seed(args.seed)
     policy = make_policy(suite.instructions, encoder, [], action_dim=suite.action_dim, horizon=1,
-                         action="keypose", obs_noise=args.obs_noise)
-    fit_normalization(policy, part, encoder, actions=True)
+                         action="keypose", obs_noise=args.obs_noise, positions=args.positions,
+                         keypose_offsets=args.offsets,
+                         keypose_min_move=tuple(args.min_move) if args.min_move else None)
+    if args.base_policy:
+        path = Path(args.base_policy)
+        if not path.is_file():
+            sys.exit(f"--base-policy {path}: no such file; pass a shared base session's policy.pt")
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        policy.load_state_dict(state)  # the tokenizer takes the base's registered entries with it
+        fit_normalization(policy, part, encoder, actions=False)
+    else:
+        fit_normalization(policy, part, encoder, actions=True)
     t0 = time.time()
-    BCTrainer(policy, BCConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=50,
-                               progress=False)).fit(part)
+    BCTrainer(policy, BCConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                               warmup_steps=args.warmup, progress=False)).fit(part)
     train_s = time.time() - t0
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2, backend="serial",
                                             steps_per_chunk=1, temporal_ensemble=False, action="keypose",
@@ -71,6 +98,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "samples": args.samples, "steps": args.steps,
+           "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "lr": args.lr,
            "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")

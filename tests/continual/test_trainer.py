@@ -147,9 +147,36 @@ def test_the_loss_follows_normalisation_loaded_after_it_was_built(encoder, demo_
     assert trainer.loss is trainer.loss  # rebuilt only when a buffer changed
 
 
+def test_one_shot_keypose_session_learns_pickcube_on_unseen_seeds(encoder, demo_cache, tiny_suite):
+    """The 1-shot session's data (one PickCube demo) and the recipes' key-pose policy (the scene
+    seen from the gripper, chosen templates, the progress rule), a few hundred BC steps, then
+    evaluation seeds no demo came from: the cube must be placed in at least one of them."""
+    from topic_rl.data.buffers import ActionTargets
+    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.fsail.stream import FSAILStream
+
+    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1, samples="arrivals"),
+                         root=demo_cache)
+    part = stream.session(1).partition  # PickCube, one demo
+    torch.manual_seed(0)
+    policy = make_policy(tiny_suite.instructions, encoder, [], action_dim=7, horizon=1, width=64, depth=2,
+                         action="keypose", obs_noise=0.1, positions="tcp", keypose_offsets="choose",
+                         keypose_min_move=(0.005, 0.05))
+    fit_normalization(policy, part, encoder, actions=True)
+    BCTrainer(policy, BCConfig(steps=300, batch_size=64, lr=1e-3, warmup_steps=20, progress=False)).fit(part)
+    task = tiny_suite.task("PickCube")
+    evaluator = Evaluator(tiny_suite, EvalConfig(episodes=2, num_workers=1, action="keypose", steps_per_chunk=1,
+                                                 temporal_ensemble=False, progress=False))
+    seeds = evaluator.seeds(task, 0)
+    assert not set(seeds) & set(part.task_buffer("PickCube")[:]["seed"].tolist())
+    success = evaluator.run_episodes(policy, task, seeds)
+    assert success.any(), success
+
+
+@pytest.mark.slow
 def test_bc_on_two_pickcube_demos_succeeds_in_closed_loop(encoder, demo_cache, tiny_suite):
     """A few hundred BC steps on the 2 tiny PickCube demos, then those demos' initial states
-    in the simulator: the policy must grasp and place the cube at least once."""
+    in the simulator: the dense policy must grasp and place the cube at least once."""
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
     from topic_rl.fsail.stream import FSAILStream
 

@@ -23,8 +23,11 @@ def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, sho
          action="dense", **options):
     torch.manual_seed(0)
     horizon = 4 if action == "dense" else 1
+    # key poses as the recipes run them: the scene seen from the gripper, chosen templates
+    keypose = {} if action == "dense" else dict(positions="tcp", keypose_offsets="choose",
+                                                    keypose_min_move=(0.005, 0.05))
     policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=horizon, width=32, depth=1,
-                         action=action)
+                         action=action, **keypose)
     strategy = make_strategy(method, policy, encoder, base=BCConfig(steps=40, batch_size=32, progress=False),
                              session=BCConfig(steps=20, batch_size=16, warmup_steps=5, progress=False),
                              **options)
@@ -64,6 +67,7 @@ def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, d
     assert bad.stat().st_size == 1000
 
 
+@pytest.mark.slow
 def test_replay_resumes_after_a_kill_past_the_first_incremental_session(tiny_suite_path, demo_cache, encoder, tmp_path):
     from topic_rl.data.generate import demo_key
     from topic_rl.envs import load_suite
@@ -183,4 +187,15 @@ def test_every_method_runs_on_key_pose_actions(method, tiny_suite, demo_cache, e
     assert saved["complete"] and saved["method"] == method
     assert saved["config"] is None and result["acc_matrix"] == saved["acc_matrix"]
     # the key-pose evaluation is not the dense one's: a checkpoint of one is not resumed as the other
-    assert torch.load(out / "checkpoint.pt", weights_only=False)["fingerprint"]["eval"]["action"] == "keypose"
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert ckpt["fingerprint"]["eval"]["action"] == "keypose"
+    state = ckpt["strategy"]
+    policy = state["policy"]
+    used = next(v for k, v in policy.items() if k.endswith("template_used"))
+    assert 0 < int(used.sum()) < len(used)  # the base's templates, then the new task's, some free
+    if method in ("topic", "tsp"):
+        # templates seeded for the new task reach the stored W_base every head is merged with
+        # (+-2 at seeding; a free slot's gripper logit stays near 0)
+        w_base = TensorDict(state["w_base"], []).flatten_keys(".")
+        grip = next(v for k, v in w_base.items() if k.endswith("proto_gripper"))
+        assert (grip[used].abs() > 1).all() and (grip[~used].abs() < 1).all()

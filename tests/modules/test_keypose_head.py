@@ -5,10 +5,11 @@ from tensordict.nn import TensorDictSequential
 
 from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization, make_bc_loss
 from topic_rl.data.buffers import ActionTargets, SessionReplayBuffers, session_demos
-from topic_rl.modules.keypose_head import KeyPoseHead, frame_layout, is_frame_entry
+from topic_rl.modules.keypose_head import KeyPoseHead, frame_layout, is_frame_entry, keypose_errors
 from topic_rl.modules.policy import make_policy
 from topic_rl.modules.text import FrozenTextEncoder
 from topic_rl.objectives.keypose import KeyPoseLoss
+from topic_rl.poses import matrix_to_quat, rotation_6d_to_matrix
 
 
 @pytest.fixture(scope="module")
@@ -73,15 +74,17 @@ def test_prediction_translates_with_the_chosen_frame(tiny_suite, encoder):
     assert torch.allclose(after[..., 3:], before[..., 3:], atol=1e-5)
 
 
-def test_one_demo_trained_prediction_follows_the_object(tiny_suite, demo_cache, encoder):
+@pytest.mark.parametrize("offsets,positions", [("mix", "world"), ("choose", "tcp")])
+def test_one_demo_trained_prediction_follows_the_object(tiny_suite, demo_cache, encoder, offsets, positions):
     """Trained on one PickCube demo (translation-augmented), the first key pose (above the
-    cube) follows the cube to a place the demo never had it."""
+    cube) follows the cube to a place the demo never had it; chosen templates also fit every
+    key pose's gripper command."""
     demos = session_demos(tiny_suite, 1, 1, root=demo_cache)
     buffers = SessionReplayBuffers(ActionTargets("keypose", 1), action_dim=7, seed=0)
     part = buffers.add_session(0, demos, {"PickCube": tiny_suite.task("PickCube").instruction_id})
     torch.manual_seed(0)
     policy = make_policy(tiny_suite.instructions, encoder, [], action_dim=7, horizon=1, width=32, depth=1,
-                         action="keypose", obs_noise=0.1)
+                         action="keypose", obs_noise=0.1, keypose_offsets=offsets, positions=positions)
     fit_normalization(policy, part, encoder, actions=True)
     BCTrainer(policy, BCConfig(steps=150, batch_size=64, lr=1e-3, warmup_steps=10, progress=False)).fit(part)
     first = part.task_buffer("PickCube")[:][:1]
@@ -96,6 +99,59 @@ def test_one_demo_trained_prediction_follows_the_object(tiny_suite, demo_cache, 
     target = first["action_chunk"][0, 0]
     assert (before[:3] - target[:3]).norm() < 0.01  # it fits its demo
     assert (after[:3] - before[:3] - shift).norm() < 0.01  # and moves with the cube
+    if offsets == "choose":
+        with torch.no_grad():
+            every = part.task_buffer("PickCube")[:]
+            pred = policy(every.clone())["action_chunk"][:, 0]
+        assert (pred[:, 7] == every["action_chunk"][:, 0, 7]).float().mean() > 0.9  # every demo step
+
+
+def test_fit_targets_seeds_templates_at_uncovered_key_poses(tiny_suite, demo_cache, encoder):
+    """``offsets="choose"``: templates start at demo key poses (offset from the nearest object
+    or goal position, rotation, gripper) until each key pose has one within tolerance, using at
+    most half the free ones; a later session's new key poses get free templates, and the
+    seeded ones stay as they are."""
+    demos = session_demos(tiny_suite, 1, 1, root=demo_cache)
+    buffers = SessionReplayBuffers(ActionTargets("keypose", 1), action_dim=7, seed=0)
+    part = buffers.add_session(0, demos, {"PickCube": tiny_suite.task("PickCube").instruction_id})
+    head = KeyPoseHead(width=32, prototypes=16, offsets="choose")
+    data = part.task_buffer("PickCube")[:]
+    head.fit_targets([data], torch.Generator().manual_seed(0))
+    seeded = head.template_used.nonzero().flatten()
+    assert 0 < len(seeded) <= 8
+    layout = frame_layout(data["observation"], 32)
+    objects = [k for k in layout.keys if k != ("extra", "tcp_pose")]
+    target = data["action_chunk"][:, 0]
+    offsets = torch.stack([target[:, :3] - data["observation"].get(k)[:, :3] for k in objects], 1)
+    nearest = offsets[torch.arange(len(offsets)), offsets.norm(dim=-1).argmin(-1)]  # [N, 3]
+    poses = torch.cat([nearest, target[:, 3:7]], -1)
+    templates = torch.cat([head.proto_pos, matrix_to_quat(rotation_6d_to_matrix(head.proto_rot))], -1)
+    err = keypose_errors(templates[seeded][None], poses[:, None])  # [N, S]
+    assert err.min(-1).values.max() <= 1.0  # every key pose covered
+    match = err.argmin(0)  # each template is one of the key poses, with its gripper
+    assert err[match, torch.arange(len(seeded))].max() < 1e-3
+    assert torch.equal(head.proto_gripper[seeded] > 0, target[match, 7] > 0)
+    # the same key poses again: nothing new; key poses 10 cm higher: free templates only
+    before = head.proto_pos.detach().clone()
+    assert head._seed_templates([data]) == []
+    higher = data.clone()
+    higher["action_chunk"][..., 2] += 0.1
+    new = head._seed_templates([higher])
+    assert new and not set(new) & set(seeded.tolist())
+    assert torch.equal(head.proto_pos[seeded], before[seeded])
+
+
+def test_min_move_passes_over_a_candidate_that_would_not_move():
+    """A candidate at the current tcp pose is passed over for the next most likely one."""
+    tcp = torch.tensor([[0.1, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0]])
+    other = torch.tensor([[0.1, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0]])
+    dist = {"candidates": torch.stack([tcp, other], 1).reshape(1, 1, 1, 2, 1, 7),  # [B, K, A, F1, P, 7]
+            "frame_logp": torch.log(torch.tensor([[[0.9, 0.1]]])), "anchor_logp": torch.zeros(1, 1, 1),
+            "offset_logp": torch.zeros(1, 1, 1), "tcp": tcp, "gripper_logit": torch.ones(1, 1),
+            "gripper_per_offset": False}
+    assert torch.allclose(KeyPoseHead(32).predict(dist)[0, 0, :7], tcp[0])
+    moved = KeyPoseHead(32, min_move=(0.005, 0.05)).predict(dist)
+    assert torch.allclose(moved[0, 0, :7], other[0]) and moved[0, 0, 7] == 1.0
 
 
 def test_keypose_policy_uses_its_own_loss(tiny_suite, encoder):
@@ -115,3 +171,46 @@ def test_camera_observations_are_refused_for_key_poses(tiny_suite, encoder):
     with pytest.raises(NotImplementedError, match="state entries"):
         make_policy(tiny_suite.instructions, encoder, [], action_dim=7, cameras=["base_camera"],
                     image_size=(64, 64), action="keypose")
+
+
+def _decisions(policy, td):
+    """The head's pooled features (what every choice is made from) and its distribution."""
+    head = policy.module[-1].module
+    out = TensorDictSequential(*list(policy.module)[:-1])(td.clone(False))
+    h = head.trunk(head.pooled(out["features", "x"], out["features", "mask"]))
+    return h, head.distribution(out["features", "x"], out["features", "mask"], td["observation"],
+                                out["obs_tokens", "names"])
+
+
+def test_scene_seen_from_the_gripper_translates_the_prediction_exactly(tiny_suite, encoder):
+    """With ``positions="tcp"`` the head's decisions cannot follow where on the table the
+    scene is: move the tcp, the object and the goal together (an untrained policy, nothing
+    held fixed) and every choice stays, every observed-frame candidate moves by as much."""
+    entries = [("agent", "qpos"), ("extra", "tcp_pose"), ("extra", "obj_pose"), ("extra", "goal_pos"),
+               ("extra", "tcp_to_obj_pos")]
+    obs = _obs()
+    td = TensorDict({"observation": obs, "instruction": torch.zeros(2, dtype=torch.long)}, [2])
+    shift = torch.tensor([0.07, -0.03, 0.0])
+    moved = obs.clone()
+    for key in ("tcp_pose", "obj_pose"):
+        moved["extra", key][:, :3] += shift
+    moved["extra", "goal_pos"] += shift
+    moved["agent", "qpos"][:, :7] += 0.3  # the arm's joints say where the tcp is: not read
+    moved_td = td.clone(False).set("observation", moved)
+    decisions = {}
+    for positions in ("tcp", "world"):
+        torch.manual_seed(0)
+        policy = make_policy(tiny_suite.instructions, encoder, entries, action_dim=7, horizon=1,
+                             width=32, depth=1, action="keypose", positions=positions).eval()
+        with torch.no_grad():
+            decisions[positions] = _decisions(policy, td), _decisions(policy, moved_td)
+    (h, dist), (h_moved, dist_moved) = decisions["tcp"]
+    assert torch.allclose(h, h_moved, atol=1e-5)
+    for key in ("frame_logp", "anchor_logp", "gripper_logit"):
+        assert torch.allclose(dist[key], dist_moved[key], atol=1e-5)
+    observed = dist["candidates"][..., 1:, :]  # [B, K, A, F, 7]: frame 0 is the world
+    assert torch.allclose(dist_moved["candidates"][..., 1:, :3] - observed[..., :3], shift, atol=1e-5)
+    assert torch.allclose(dist_moved["candidates"][..., 1:, 3:], observed[..., 3:], atol=1e-5)
+    # seen in world positions, the same policy's decisions follow the positions
+    (h, _), (h_moved, _) = decisions["world"]
+    assert not torch.allclose(h, h_moved, atol=1e-4)

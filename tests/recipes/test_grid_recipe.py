@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -32,6 +34,7 @@ def test_grid_runs_methods_and_writes_the_report(tmp_path, tiny_suite_path, demo
     assert "| finetune |" in proc.stdout and "Average Acc." in proc.stdout
 
 
+@pytest.mark.slow
 def test_lambda_ablation_recipe_pairs_lambdas_and_writes_its_table(tmp_path, tiny_suite_path, demo_cache):
     env = {**os.environ, "TOPIC_RL_CACHE": str(demo_cache), "TQDM_DISABLE": "1"}
     out = tmp_path / "ablation"

@@ -60,8 +60,10 @@ from topic_rl.continual.base import Strategy, require_positive
 from topic_rl.continual.ces import TaskRelationGraph
 from topic_rl.continual.trainer import BCTrainer
 from topic_rl.data.buffers import SessionPartition
+from topic_rl.modules.keypose_head import KEYPOSE_TEMPLATE_PARAMS
 from topic_rl.modules.policy import (
     PerTaskWeights,
+    action_head,
     assign_weights,
     instructions_of,
     policy_encoder,
@@ -197,11 +199,35 @@ class TSP(Strategy):
 
     # ------------------------------------------------------------------ session hooks
     def begin_session(self, session) -> None:
+        head = action_head(self.policy)
+        templates = getattr(head, "template_used", None)
+        before = None if templates is None else templates.clone()
         super().begin_session(session)
+        if before is not None and session.index > 0:
+            self._share_new_templates(head, templates & ~before)
         if session.index == 0 and self.base_prompts:  # stage 1 trains the base tasks' prompts too
             for task in session.new_tasks:
                 if task.name not in self.slots:
                     self._new_task(task)
+
+    @torch.no_grad()
+    def _share_new_templates(self, head, slots: torch.Tensor) -> None:
+        """Key-pose templates seeded for this session's tasks (in free slots, which no earlier
+        task uses) go into every stored W: the new task's training starts from the current
+        head, and the merge mixes ``W_base`` and the graph's heads, which would otherwise hold
+        those slots' unseeded values."""
+        if not slots.any():
+            return
+        own = dict(self.policy.named_parameters())
+        names = [n for n in self.weight_names if n.rsplit(".", 1)[-1] in KEYPOSE_TEMPLATE_PARAMS]
+        stored = [self.w_base, self.current, *self.graph.weights, *self.slot_weights]
+        for weights in stored:
+            if weights is None:
+                continue
+            flat = weights.flatten_keys(".")
+            for name in names:
+                flat[name][slots] = own[name][slots]
+            weights.update(flat.unflatten_keys("."))
 
     def train_module(self, session) -> nn.Module:
         if session.index == 0 and self.base_prompts:

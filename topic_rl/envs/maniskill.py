@@ -127,8 +127,11 @@ class ManiSkillEnv(EnvBase):
             num_envs=num_envs,
             sim_backend=sim_backend,
             render_mode=render_mode,
-            **(env_kwargs or {}),
+            # ManiSkill asks for a CUDA renderer unless told otherwise, and warns at every env
+            # start where none exists: say which one this machine has
+            render_backend="gpu" if torch.cuda.is_available() else "cpu",
         )
+        kwargs.update(env_kwargs or {})
         if max_episode_steps is not None:
             kwargs["max_episode_steps"] = max_episode_steps
         self._env = gym.make(env_id, **kwargs)

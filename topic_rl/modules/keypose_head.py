@@ -13,16 +13,24 @@ of its ``K`` key poses the head chooses:
 - an **anchor** A, the thing to move: the tcp itself, or an object frame (the object held:
   its in-hand transform ``A^-1 * tcp`` is read from the current observation, so the tcp
   target follows where the object really is in the hand);
-- an **offset** O, a convex mixture of ``prototypes`` learned offsets (position and 6-D
-  rotation) weighted from the pooled features.
+- an **offset** O among ``prototypes`` learned offsets (position and 6-D rotation): with
+  ``offsets="choose"`` one of them, a third discrete choice beside the frame and the anchor,
+  and each prototype carries its own gripper command (a key pose is then one of a few
+  templates, offset and gripper together, as RVT's heatmap argmax and rotation bins are:
+  the gripper follows the phase chosen); with ``offsets="mix"`` a convex mixture weighted
+  from the pooled features, and the gripper from those features.
 
 The target is ``tcp* = F * O * (A^-1 * tcp)``, and a gripper command. The offset is a
 mixture of stored values, not a function of absolute positions, so it cannot extrapolate
 with them: moving the objects moves the target by the same amount (one demo generalises to
 new object positions), as long as the same frame and offset are chosen.
 
-Training (:class:`~topic_rl.objectives.keypose.KeyPoseLoss`) treats the (anchor, frame)
-choice as a mixture of experts; at inference the most likely pair acts (``hard=True``).
+Training (:class:`~topic_rl.objectives.keypose.KeyPoseLoss`) treats the (anchor, frame,
+offset) choice as a mixture of experts; at inference the most likely candidate acts, except
+one that would not move: a key frame is never within ``min_move`` of the pose before it
+with the same gripper command (:class:`~topic_rl.data.keyposes.KeyframeConfig` drops such
+frames), so a candidate at the current tcp pose that leaves the gripper as it is comes from
+a policy that lost track of its phase, and the next best one is taken.
 
 Example:
     >>> import torch
@@ -56,6 +64,10 @@ from topic_rl.poses import (
 
 TCP_FRAME = ("extra", "tcp_pose")
 KEYPOSE_DIM = 8
+OFFSETS = ("choose", "mix")
+KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
+QPOS = ("agent", "qpos")
+OPEN_WIDTH = 0.07  # Panda: the two finger joints (0-0.04 m each) sum above this when open
 
 
 def is_frame_entry(key: tuple[str, ...], numel: int) -> bool:
@@ -136,12 +148,19 @@ class KeyPoseHead(ChunkHead):
         hidden: width of the pooled-feature MLP.
         anchors: let the head move a held object's frame rather than the tcp.
         pool: ``"mean"`` | ``"attention"``, as :class:`ChunkHead`.
+        offsets: ``"choose"``: one prototype per key pose | ``"mix"``: a convex mixture.
+        min_move: ``(metres, radians)``: at inference, a candidate of the first key pose this
+            close to the current tcp pose is passed over (``None``: never).
     """
 
     def __init__(self, width: int, horizon: int = 1, max_entry_dim: int = 32, prototypes: int = 64,
-                 hidden: int = 256, anchors: bool = True, pool: str = "mean"):
+                 hidden: int = 256, anchors: bool = True, pool: str = "mean", offsets: str = "mix",
+                 min_move: tuple[float, float] | None = None):
         super().__init__(width, horizon, KEYPOSE_DIM, pool)
+        if offsets not in OFFSETS:
+            raise ValueError(f"offsets must be one of {OFFSETS}, got {offsets!r}")
         self.max_entry_dim, self.prototypes, self.anchors = max_entry_dim, prototypes, anchors
+        self.offsets, self.min_move = offsets, min_move
         k = horizon
         self.trunk = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, hidden), nn.GELU())
         # per key pose: frame query, anchor query, prototype logits, gripper logit
@@ -157,28 +176,93 @@ class KeyPoseHead(ChunkHead):
         self.proto_pos = nn.Parameter(torch.randn(prototypes, 3) * 0.05)
         identity6 = torch.tensor([1.0, 0, 0, 0, 1, 0])
         self.proto_rot = nn.Parameter(identity6 + torch.randn(prototypes, 6) * 0.1)
+        if offsets == "choose":  # each template's gripper logit (no draw from torch's RNG)
+            self.proto_gripper = nn.Parameter(torch.zeros(prototypes))
+            # templates seeded from demos so far; the others are free for later sessions' key poses
+            self.register_buffer("template_used", torch.zeros(prototypes, dtype=torch.bool))
 
     @torch.no_grad()
     def fit_action_normalization(self, actions: torch.Tensor, min_std: float = 1e-2) -> None:
         """Nothing to normalise: key poses are metres and rotations in the observation's frames."""
 
     @torch.no_grad()
-    def fit_targets(self, targets: torch.Tensor, generator: torch.Generator | None = None) -> None:
-        """Start the prototype rotations at rotations the demos' key poses have
-        (``targets [N, K, 8]``, world frame), drawn at random: a rotation loss has no gradient
+    def fit_targets(self, parts: list[TensorDictBase], generator: torch.Generator | None = None) -> None:
+        """Start the prototypes where the demos' key poses are (``parts``: training samples
+        with ``observation`` and ``action_chunk [N, K, 8]``, one TensorDict per task).
+
+        Mixed offsets: rotations drawn from the key poses' (a rotation loss has no gradient
         half a turn away from its target, so prototypes must not start at the identity when
-        the gripper points down."""
-        quats = targets.reshape(-1, targets.shape[-1])[:, 3:7].float()
+        the gripper points down). Chosen offsets (``offsets="choose"``): whole templates, a
+        key pose's offset from its nearest object or goal position with its rotation and
+        gripper, so every phase of the demos has a template from the first step (the mixture
+        of experts otherwise lets one template take several phases). Called again in a later
+        session, it seeds free templates for the new tasks' key poses that the seeded ones do
+        not cover, and leaves the others as they are."""
+        if self.offsets == "choose":
+            self._seed_templates(parts)
+            return
+        quats = torch.cat([td["action_chunk"].reshape(-1, td["action_chunk"].shape[-1])[:, 3:7].float()
+                           for td in parts]) if parts else torch.zeros(0, 4)
         if not len(quats):
             return
         pick = torch.randint(len(quats), (self.prototypes,), generator=generator)
         self.proto_rot.copy_(matrix_to_rotation_6d(quat_to_matrix(standardize(quats[pick]))))
 
+    @torch.no_grad()
+    def _seed_templates(self, parts: list[TensorDictBase], tolerance: float = 1.0) -> list[int]:
+        """Seed free templates at the key poses of ``parts`` that no seeded template covers
+        (``keypose_errors`` above ``tolerance``: 1 = 1 cm or about 0.5 rad; or the other
+        gripper command), by farthest-point
+        sampling, using at most half the free templates (later sessions keep the rest).
+        Deterministic; returns the templates seeded."""
+        offsets, grips = [], []
+        for td in parts:
+            targets = td["action_chunk"].reshape(-1, td["action_chunk"].shape[-1]).float()
+            layout = frame_layout(td["observation"], self.max_entry_dim)
+            objects = [i for i, key in enumerate(layout.keys) if key != TCP_FRAME]
+            if not objects:
+                continue
+            k = td["action_chunk"].shape[-2]
+            frames = _frame_poses(td["observation"], layout)[:, objects, :3]  # [N, F, 3]
+            frames = frames.unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(objects), 3)
+            rel = targets[:, None, :3] - frames  # [N*K, F, 3]: offsets with the world's axes
+            nearest = rel.norm(dim=-1).argmin(-1)
+            offsets.append(torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1))
+            grips.append(targets[:, 7])
+        if not offsets:
+            return []
+        offsets, grips = torch.cat(offsets), torch.cat(grips)
+        templates = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
+        used = self.template_used.nonzero().flatten().tolist()
+        free = (~self.template_used).nonzero().flatten().tolist()
+        opens = grips > 0
+
+        def errors(poses, opening, to, to_opening):  # a template with the other gripper does not cover
+            return keypose_errors(poses, to) + 1e3 * (opening != to_opening)
+
+        gap = torch.full((len(offsets),), float("inf"))
+        if used:  # how far each key pose is from the templates it could use
+            gap = errors(templates[used][None], self.proto_gripper[used][None] > 0,
+                         offsets[:, None], opens[:, None]).min(-1).values
+        seeded = []
+        for slot in free[: max(1, len(free) // 2)]:
+            i = int(gap.argmax())
+            if gap[i] <= tolerance:
+                break
+            self.proto_pos[slot] = offsets[i, :3]
+            self.proto_rot[slot] = matrix_to_rotation_6d(quat_to_matrix(standardize(offsets[i, 3:])))
+            self.proto_gripper[slot] = 2.0 if grips[i] > 0 else -2.0
+            self.template_used[slot] = True
+            seeded.append(slot)
+            gap = torch.minimum(gap, errors(offsets[i][None], opens[i], offsets, opens))
+        return seeded
+
     def distribution(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                      names: torch.Tensor | None = None) -> dict:
-        """Everything the loss and the prediction need: per (anchor, frame) candidate tcp
-        targets ``[*B, K, A, F, 7]``, their log-probabilities, the gripper logits ``[*B, K]``,
-        and the frame poses ``[*B, F, 7]``."""
+        """Everything the loss and the prediction need: per (anchor, frame, offset) candidate
+        tcp targets ``[*B, K, A, F, P, 7]`` (``P`` = 1 for mixed offsets), the log-probabilities
+        of each choice, the gripper logits ``[*B, K]``, the frame poses ``[*B, F, 7]`` and the
+        current tcp pose ``[*B, 7]``."""
         layout = frame_layout(observation, self.max_entry_dim)
         frames = _frame_poses(observation, layout) if layout.keys else features.new_zeros(
             *features.shape[:-2], 0, 7)
@@ -217,34 +301,79 @@ class KeyPoseHead(ChunkHead):
         a_query = self.anchor_query(h).reshape(*batch, k, c)
         anchor_logp = torch.log_softmax(a_query @ a_keys.transpose(-1, -2) / math.sqrt(c), -1)  # [*B, K, A]
 
-        # offsets: a convex mixture of prototypes
-        w = torch.softmax(self.proto_logits(h).reshape(*batch, k, self.prototypes), -1)
-        off_pos = w @ self.proto_pos  # [*B, K, 3]
-        off_rot = _mix_rotations(rotation_6d_to_matrix(self.proto_rot), w)  # [*B, K, 3, 3]
-        offset = torch.cat([off_pos, matrix_to_quat(off_rot)], -1)  # [*B, K, 7]
+        proto_logits = self.proto_logits(h).reshape(*batch, k, self.prototypes)
+        if self.offsets == "choose":  # every prototype is a candidate offset: [P, 7]
+            offset = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
+            offset_logp = torch.log_softmax(proto_logits, -1)  # [*B, K, P]
+            # F * O for every (frame, prototype), the same for each of the K key poses
+            anchor_target = pose_mul(ref[..., :, None, :], offset).unsqueeze(-4)  # [*B, 1, F1, P, 7]
+        else:  # one offset per key pose: a convex mixture of prototypes
+            w = torch.softmax(proto_logits, -1)
+            off_pos = w @ self.proto_pos  # [*B, K, 3]
+            off_rot = _mix_rotations(rotation_6d_to_matrix(self.proto_rot), w)  # [*B, K, 3, 3]
+            offset = torch.cat([off_pos, matrix_to_quat(off_rot)], -1)  # [*B, K, 7]
+            offset_logp = proto_logits.new_zeros(*batch, k, 1)
+            anchor_target = pose_mul(ref.unsqueeze(-3), offset.unsqueeze(-2)).unsqueeze(-2)  # [*B, K, F1, 1, 7]
 
-        # tcp* = F * O * (A^-1 * tcp) for every (anchor, frame)
-        anchor_target = pose_mul(ref.unsqueeze(-3), offset.unsqueeze(-2))  # [*B, K, F1, 7]
-        cand = pose_mul(anchor_target.unsqueeze(-3), in_hand[..., None, :, None, :])  # [*B, K, A, F1, 7]
+        # tcp* = F * O * (A^-1 * tcp) for every (anchor, frame, offset)
+        cand = pose_mul(anchor_target.unsqueeze(-4), in_hand[..., None, :, None, None, :])  # [*B, K, A, F1, P, 7]
+        # the gripper: the chosen template's ([P]) or, for mixed offsets, the features' ([*B, K])
+        gripper = self.proto_gripper if self.offsets == "choose" else self.gripper(h)
+        qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
         return {"candidates": cand, "frame_logp": frame_logp, "anchor_logp": anchor_logp,
-                "gripper_logit": self.gripper(h), "frames": ref, "anchor_target": anchor_target,
+                "offset_logp": offset_logp, "tcp": tcp, "gripper_logit": gripper,
+                "gripper_open": None if qpos is None else qpos[..., -2:].sum(-1) > OPEN_WIDTH,
+                "gripper_per_offset": self.offsets == "choose", "frames": ref, "anchor_target": anchor_target,
                 # indices among ref (the world is 0): the tcp's frames, and the frames that turn with an object
                 "tcp_frames": [] if tcp_i is None else [1 + tcp_i, 1 + len(layout.keys) + full.index(tcp_i)],
                 "rotating_frames": [1 + i for i in full]}
 
     def predict(self, dist: dict) -> torch.Tensor:
-        """The most likely (anchor, frame) candidate, and the gripper at +-1: ``[*B, K, 8]``."""
-        cand = dist["candidates"]
-        joint = dist["anchor_logp"].unsqueeze(-1) + dist["frame_logp"].unsqueeze(-2)  # [*B, K, A, F1]
-        best = joint.flatten(-2).argmax(-1)  # [*B, K]
-        flat = cand.flatten(-3, -2)  # [*B, K, A*F1, 7]
-        pose = flat.gather(-2, best[..., None, None].expand(*best.shape, 1, 7)).squeeze(-2)
-        grip = torch.where(dist["gripper_logit"] > 0, 1.0, -1.0).unsqueeze(-1)
+        """The most likely (anchor, frame, offset) candidate, and the gripper at +-1:
+        ``[*B, K, 8]``; the first key pose passes over candidates that would not move
+        (``min_move``) while another one remains."""
+        cand = joint_candidates(dist)  # [*B, K, N, 7]
+        joint = joint_logp(dist).flatten(-3)  # [*B, K, N]
+        logit = dist["gripper_logit"]
+        if self.min_move is not None:
+            dpos, dang = pose_distance(cand[..., :1, :, :], dist["tcp"][..., None, None, :])
+            still = (dpos < self.min_move[0]) & (dang < self.min_move[1])  # [*B, 1, N]
+            if dist["gripper_per_offset"] and dist.get("gripper_open") is not None:
+                # a template that opens or closes the gripper where it is does move it
+                opens = (logit > 0).repeat(still.shape[-1] // logit.shape[-1])  # [N]
+                still = still & (opens == dist["gripper_open"][..., None, None])
+            still = still & ~still.all(-1, keepdim=True)  # something must remain
+            first = joint[..., :1, :].masked_fill(still, float("-inf"))
+            joint = torch.cat([first, joint[..., 1:, :]], -2)
+        best = joint.argmax(-1)  # [*B, K]
+        pose = cand.gather(-2, best[..., None, None].expand(*best.shape, 1, 7)).squeeze(-2)
+        if dist["gripper_per_offset"]:  # the chosen candidate's template (offsets vary fastest)
+            logit = logit[best % logit.shape[-1]]
+        grip = torch.where(logit > 0, 1.0, -1.0).unsqueeze(-1)
         return torch.cat([pose, grip.to(pose.dtype)], -1)
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                 names: torch.Tensor | None = None) -> torch.Tensor:
         return self.predict(self.distribution(features, mask, observation, names))
+
+
+def joint_logp(dist: dict) -> torch.Tensor:
+    """``[*B, K, A, F1, P]``: log-probability of each (anchor, frame, offset) candidate."""
+    return (dist["anchor_logp"][..., :, None, None] + dist["frame_logp"][..., None, :, None]
+            + dist["offset_logp"][..., None, None, :])
+
+
+def joint_candidates(dist: dict) -> torch.Tensor:
+    """The candidates flattened over their choices: ``[*B, K, A * F1 * P, 7]``."""
+    cand = dist["candidates"]
+    shape = torch.broadcast_shapes(cand.shape[:-1], dist["frame_logp"].shape[:-1] + cand.shape[-4:-1])
+    return cand.expand(*shape, 7).flatten(-4, -2)
+
+
+def pose_distance(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Position distance (metres) and rotation angle (radians) between poses ``[..., 7]``."""
+    dot = (standardize(a[..., 3:]) * standardize(b[..., 3:])).sum(-1).abs().clamp(max=1.0)
+    return (a[..., :3] - b[..., :3]).norm(dim=-1), 2 * torch.acos(dot)
 
 
 def keypose_errors(candidates: torch.Tensor, target: torch.Tensor, rot_weight: float = 1.0,
@@ -257,4 +386,5 @@ def keypose_errors(candidates: torch.Tensor, target: torch.Tensor, rot_weight: f
     return dpos + rot_weight * drot
 
 
-__all__ = ["KeyPoseHead", "frame_layout", "is_frame_entry", "keypose_errors"]
+__all__ = ["KEYPOSE_TEMPLATE_PARAMS", "KeyPoseHead", "frame_layout", "is_frame_entry", "joint_candidates", "joint_logp",
+           "keypose_errors", "pose_distance"]

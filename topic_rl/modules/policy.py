@@ -59,9 +59,12 @@ def make_policy(
     diffusion_sample_steps: int = 10,
     dropout: float = 0.0,
     state_value_mixing: str = "add",
+    positions: str = "world",
     action: str = "dense",
     keypose_prototypes: int = 64,
     keypose_anchors: bool = True,
+    keypose_offsets: str = "mix",
+    keypose_min_move: tuple[float, float] | None = None,
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -75,13 +78,15 @@ def make_policy(
     :class:`DiffusionChunkHead` (``diffusion_steps`` noise levels in training,
     ``diffusion_sample_steps`` DDIM steps per query). ``dropout`` is the MVTE's dropout rate
     (attention and feed-forward, training only). ``state_value_mixing`` is the state
-    tokenizer's ``value_mixing`` (``"add"`` or ``"film"``, :class:`StateDictTokenizer`).
+    tokenizer's ``value_mixing`` (``"add"`` or ``"film"``, :class:`StateDictTokenizer`);
+    ``positions`` its ``positions`` (``"world"``, or ``"tcp"``: the scene seen from the gripper).
 
     ``action="keypose"`` makes the head a :class:`~topic_rl.modules.keypose_head.KeyPoseHead`:
     ``action_chunk`` is then the next ``horizon`` key poses ``[*B, K, 8]`` (tcp world pose and
     gripper, executed by :class:`~topic_rl.envs.keypose_env.KeyPoseEnv`), each relative to a
     frame of the observation (``keypose_prototypes`` learned offsets, ``keypose_anchors``:
-    may move a held object's frame); ``head`` and the diffusion settings are then unused.
+    may move a held object's frame, ``keypose_offsets`` and ``keypose_min_move``: the head's
+    ``offsets`` and ``min_move``); ``head`` and the diffusion settings are then unused.
     ``"dense"`` (the baseline) predicts ``horizon`` control actions."""
     if action not in ACTION_SPACES:
         raise ValueError(f"policy action must be one of {ACTION_SPACES}, got {action!r}")
@@ -89,13 +94,16 @@ def make_policy(
         raise ValueError(f"policy head must be one of {HEADS}, got {head!r}")
     if cameras and action == "keypose":
         refuse_cameras()
+    if cameras and positions != "world":
+        raise ValueError(f"positions={positions!r} applies to state_dict observations; camera "
+                         "images are seen from their cameras: use positions='world'")
     if cameras:
         tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim,
                                   obs_noise=obs_noise, value_mixing=state_value_mixing)
         tokenizer.state.register_names(state_entries, encoder)
     else:
         tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise,
-                                       value_mixing=state_value_mixing)
+                                       value_mixing=state_value_mixing, positions=positions)
         tokenizer.register_names(state_entries, encoder)
         tokenizer.return_name_tokens = action == "keypose"
     mvte_in = [("language", "tokens"), ("language", "mask"), ("obs_tokens", "tokens"),
@@ -113,17 +121,19 @@ def make_policy(
                          out_keys=[("features", "x"), ("features", "mask"), ("features", "prompts")]),
         # the head last: the modules before it draw their initial weights as they always did
         _head_module(action, head, width, horizon, action_dim, head_pool, diffusion_steps,
-                     diffusion_sample_steps, max_entry_dim, keypose_prototypes, keypose_anchors),
+                     diffusion_sample_steps, max_entry_dim, keypose_prototypes, keypose_anchors,
+                     keypose_offsets, keypose_min_move),
     )
 
 
 def _head_module(action: str, head: str, width: int, horizon: int, action_dim: int, pool: str,
                  diffusion_steps: int, diffusion_sample_steps: int, max_entry_dim: int,
-                 prototypes: int, anchors: bool) -> TensorDictModule:
+                 prototypes: int, anchors: bool, offsets: str = "mix",
+                 min_move: tuple[float, float] | None = None) -> TensorDictModule:
     features = [("features", "x"), ("features", "mask")]
     if action == "keypose":
         return TensorDictModule(KeyPoseHead(width, horizon, max_entry_dim, prototypes, anchors=anchors,
-                                            pool=pool),
+                                            pool=pool, offsets=offsets, min_move=min_move),
                                 in_keys=features + ["observation", ("obs_tokens", "names")],
                                 out_keys=[ACTION_KEY])
     return TensorDictModule(_make_head(head, width, horizon, action_dim, pool, diffusion_steps,

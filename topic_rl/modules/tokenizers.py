@@ -9,6 +9,10 @@
   With ``value_mixing="film"`` the value projection is also scaled per channel by a
   projection of the name embedding, so entries of the same width (a goal position and a
   tcp-to-object vector) need not share one subspace; still no parameter per entry.
+  With ``positions="tcp"`` the scene is seen from the gripper: every observed frame's
+  position (:func:`tcp_relative`) is taken relative to the tcp's, so what the policy decides
+  cannot follow where on the table the scene is (one demo then generalises to new object
+  positions: BENCHMARKS.md, key poses).
 - :class:`RGBDTokenizer` (the GPU path): patch tokens per camera plus a view embedding,
   plus proprioception tokens from a :class:`StateDictTokenizer`.
 - :class:`LanguageProjection`: frozen instruction token embeddings -> width C.
@@ -38,6 +42,42 @@ from torch import nn
 
 TEXT_DIM = 384  # all-MiniLM-L6-v2
 VALUE_MIXING = ("add", "film")
+POSITIONS = ("world", "tcp")
+TCP_KEY = ("extra", "tcp_pose")
+ARM_JOINTS = 7  # Panda: agent/qpos holds 7 arm joints, then the 2 fingers
+
+
+def tcp_relative(observation: TensorDictBase) -> TensorDictBase:
+    """``observation`` seen from the gripper: each frame entry's position
+    (:func:`~topic_rl.modules.keypose_head.is_frame_entry`) minus the tcp's; the tcp keeps its
+    height and rotation, its x and y become 0; ``agent/qpos`` keeps the fingers, its arm
+    joints (which hold where the arm is) become 0. A translation of the whole scene over the
+    table leaves the result unchanged. Rotations, velocities and relative vectors are kept.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> obs = TensorDict({"extra": {"tcp_pose": torch.tensor([[0.1, 0.2, 0.3, 1.0, 0, 0, 0]]),
+        ...                             "goal_pos": torch.tensor([[0.4, 0.2, 0.3]])}}, [1])
+        >>> tcp_relative(obs)["extra", "goal_pos"]
+        tensor([[0.3000, 0.0000, 0.0000]])
+    """
+    from topic_rl.modules.keypose_head import is_frame_entry  # (keypose_head imports this module)
+
+    if TCP_KEY not in observation.keys(include_nested=True):
+        raise KeyError("positions='tcp' needs extra/tcp_pose in the observation (state_dict mode)")
+    out = observation.copy()  # a shallow copy: the caller's entries are not written
+    tcp = observation.get(TCP_KEY)[..., :3]
+    for key in observation.keys(include_nested=True, leaves_only=True):
+        key = (key,) if isinstance(key, str) else tuple(key)
+        value = observation.get(key)
+        if key == TCP_KEY:
+            out.set(key, torch.cat([torch.zeros_like(value[..., :2]), value[..., 2:]], -1))
+        elif value.dim() > observation.batch_dims and is_frame_entry(key, value.shape[-1]):
+            out.set(key, torch.cat([value[..., :3] - tcp, value[..., 3:]], -1))
+        elif key == ("agent", "qpos"):
+            out.set(key, torch.cat([torch.zeros_like(value[..., :ARM_JOINTS]), value[..., ARM_JOINTS:]], -1))
+    return out
 
 
 def entry_name(key: tuple[str, ...] | str) -> str:
@@ -69,13 +109,18 @@ class StateDictTokenizer(nn.Module):
             token = value_proj(value) * (1 + name_scale(name)) + name_proj(name), the scale
             starting at zero and drawing nothing from torch's RNG (a policy built with it has
             the same initial weights and outputs as with ``"add"``).
+        positions: ``"world"``: values as observed; ``"tcp"``: frame positions relative to
+            the tcp (:func:`tcp_relative`), in training, normalisation and inference alike.
     """
 
     def __init__(self, width: int, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
-                 obs_noise: float = 0.0, value_mixing: str = "add"):
+                 obs_noise: float = 0.0, value_mixing: str = "add", positions: str = "world"):
         super().__init__()
         if value_mixing not in VALUE_MIXING:
             raise ValueError(f"value_mixing must be one of {VALUE_MIXING}, got {value_mixing!r}")
+        if positions not in POSITIONS:
+            raise ValueError(f"positions must be one of {POSITIONS}, got {positions!r}")
+        self.positions = positions
         self.max_entry_dim = max_entry_dim
         self.obs_noise = obs_noise
         self.value_proj = nn.Linear(max_entry_dim, width)
@@ -137,7 +182,7 @@ class StateDictTokenizer(nn.Module):
         """
         values: dict[str, list[torch.Tensor]] = {}
         for obs in observations:
-            obs = obs.exclude(*IMAGE_GROUPS)
+            obs = self._seen(obs.exclude(*IMAGE_GROUPS))
             for key in obs.keys(include_nested=True, leaves_only=True):
                 for name, v in self._tokens_of(key, obs.get(key), obs.batch_dims):
                     if name in self.names and not self.value_fitted[self.names[name]]:
@@ -163,6 +208,10 @@ class StateDictTokenizer(nn.Module):
                 setattr(self, name, torch.empty_like(state_dict[prefix + name]))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
+    def _seen(self, observation: TensorDictBase) -> TensorDictBase:
+        """The observation as this tokenizer reads it (``positions``)."""
+        return tcp_relative(observation) if self.positions == "tcp" else observation
+
     def _tokens_of(self, key, value: torch.Tensor, batch_dims: int) -> list[tuple[str, torch.Tensor]]:
         """``[(token name, zero-padded values [*B, max_entry_dim])]`` of one entry."""
         value = value.float().reshape(*value.shape[:batch_dims], -1)
@@ -173,6 +222,7 @@ class StateDictTokenizer(nn.Module):
     def forward(self, observation: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Tokens ``[*B, K, C]`` (entries in sorted key order, a wide entry's parts in
         order) and mask ``[*B, K]``."""
+        observation = self._seen(observation)
         ids, values = [], []
         for key in sorted(observation.keys(include_nested=True, leaves_only=True)):
             for name, value in self._tokens_of(key, observation.get(key), observation.batch_dims):

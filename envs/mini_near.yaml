@@ -27,6 +27,11 @@ tasks:
       - slide the cube onto the target
       - move the block forward to the marked goal
       - shove the cube until it reaches the goal area
+    eval_paraphrases:
+      - nudge the cube forward until it sits on the goal
+      - move the cube ahead onto the target zone by pushing it
+      - press the block forward into the goal area
+      - push the block away from the robot onto the target
   - name: PickCube
     env_id: PickCube-v1
     split: base
@@ -36,6 +41,11 @@ tasks:
       - grasp the cube and lift it to the target point
       - lift the block and carry it to the goal in the air
       - take the cube and bring it to the marked position
+    eval_paraphrases:
+      - raise the cube off the table and hold it at the goal
+      - lift the block up to the target location
+      - grab the cube and bring it up to the point in the air
+      - carry the cube up to where the goal marker floats
   - name: StackCube
     env_id: StackCube-v1
     split: base
@@ -45,6 +55,11 @@ tasks:
       - put the red block onto the green block
       - place the red cube on the green one
       - pile the red cube on top of the green cube
+    eval_paraphrases:
+      - set the red cube down on the green cube
+      - place the red block on top of the green one
+      - put the red cube onto the green cube to make a stack
+      - build a two-cube tower with red on green
   # incremental sessions, in order
   - name: PullCube
     env_id: PullCube-v1
@@ -55,6 +70,11 @@ tasks:
       - drag the cube toward the robot onto the target
       - pull the block back to the marked goal
       - draw the cube in until it reaches the goal area
+    eval_paraphrases:
+      - bring the cube back toward the robot onto the goal
+      - tug the block backward to the target zone
+      - "draw the cube toward the robot's base until it is on the goal"
+      - pull the cube in to the marked area
   - name: PlaceSphere
     env_id: PlaceSphere-v1
     split: incremental
@@ -64,3 +84,8 @@ tasks:
       - put the ball in the container
       - drop the sphere inside the bin
       - move the ball into the box
+    eval_paraphrases:
+      - put the ball into the bin
+      - drop the ball in the container
+      - place the sphere inside the box
+      - move the round ball into the little bin

@@ -59,6 +59,7 @@ eval:                    # with policy.action=keypose, steps_per_chunk and tempo
   backend: serial        # measured faster than one process per env on 2 cores (BENCHMARKS.md)
   video_dir: null        # a folder: record the first episodes of each task as mp4
   video_episodes: 1
+  instructions: train     # train | paraphrase: each episode worded by one of the task's held-out eval_paraphrases (the lookup is not told)
 logger:
   backend: wandb         # wandb (offline unless WANDB_API_KEY is set) | csv | ""
   project: topic-rl

@@ -16,6 +16,13 @@ def test_shipped_suites_load(name):
         assert set(task.demo_seeds).isdisjoint(task.eval_seeds)
         assert suite.instructions[task.instruction_id] == task.instruction
         assert suite.task_of_instruction(task.paraphrase_ids[-1]) is task
+        # held-out wordings for the lookup bench and eval.instructions=paraphrase
+        assert len(task.eval_paraphrases) >= 3
+        assert [suite.instructions[i] for i in task.eval_paraphrase_ids] == list(task.eval_paraphrases)
+        assert suite.task_of_instruction(task.eval_paraphrase_ids[0]) is task
+    # they come after every training instruction: adding some moves no other id
+    first_held_out = min(i for t in suite.tasks for i in t.eval_paraphrase_ids)
+    assert first_held_out == sum(1 + len(t.paraphrases) for t in suite.tasks)
     if name == "fsail15":
         assert (len(suite.base_tasks), len(suite.incremental_tasks)) == (10, 5)
 
@@ -89,6 +96,8 @@ def test_valid_minimal_suite(tmp_path):
          "tasks[0] (PushCube).eval_seed", "disjoint from the demo seeds"),
         (DEFAULTS + GOOD_TASK + "    colour: red\n", "tasks[0] (PushCube).colour", "one of the task fields"),
         ("name: bad\ntasks: []\n", "tasks", "non-empty list"),
+        (DEFAULTS + GOOD_TASK + "    eval_paraphrases: [a, d]\n", "tasks[0] (PushCube).eval_paraphrases",
+         "none equal to the instruction or one of its paraphrases"),
         (DEFAULTS + GOOD_TASK.replace("split: base", "split: incremental"), "tasks",
          "at least one task with split: base"),
     ],
@@ -118,3 +127,17 @@ def test_missing_suite_file(tmp_path):
 def test_malformed_yaml(tmp_path):
     with pytest.raises(SuiteError, match="expected valid YAML"):
         load_suite(_write(tmp_path, "name: [unclosed\n"))
+
+
+def test_a_typo_in_an_env_id_names_the_file_the_task_and_the_nearest_ids(tmp_path):
+    path = _write(tmp_path, DEFAULTS + GOOD_TASK.replace("PushCube-v1", "PushCub-v1"))
+    with pytest.raises(SuiteError) as err:
+        load_suite(path)
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: tasks[0] (PushCube).env_id: expected an env id registered with ManiSkill")
+    assert "did you mean 'PushCube-v1'" in msg and msg.endswith("got 'PushCub-v1'")
+
+
+def test_the_projects_own_env_ids_are_registered(tmp_path):
+    suite = load_suite(_write(tmp_path, DEFAULTS + GOOD_TASK.replace("PushCube-v1", "UnstackCube-v1")))
+    assert suite.task("PushCube").env_id == "UnstackCube-v1"

@@ -173,3 +173,33 @@ def test_a_stochastic_policy_draws_the_same_actions_each_call_and_leaves_the_cal
     drawn.clear()
     evaluator.run_episodes(noisy, short, [12, 13])  # other seeds: other draws
     assert not torch.equal(first[0], drawn[0])
+
+
+def test_paraphrase_evaluation_words_each_episode_and_logs_what_it_was_taken_for(tiny_suite):
+    from dataclasses import replace
+
+    push = tiny_suite.task("PushCube")
+    with pytest.raises(ValueError, match=r"tiny.yaml: task PushCube has no eval_paraphrases"):
+        Evaluator(tiny_suite, EvalConfig(instructions="paraphrase", progress=False)).instruction_of(push, 1000000)
+    # the suite's own paraphrases stand in for held-out wordings here
+    task = replace(push, eval_paraphrase_ids=push.paraphrase_ids[:2])
+    suite = replace(tiny_suite, tasks=(task,))
+    given, asked = [], []
+
+    def idle(td):
+        given.append(td["instruction"].reshape(-1).tolist())
+        return td.set("action_chunk", torch.zeros(td.shape[0], 4, 7))
+
+    def identify(td):
+        asked.append(td["instruction"].reshape(-1).tolist())
+        return [("PullCube", True)] * td["instruction"].numel()
+
+    evaluator = Evaluator(suite, EvalConfig(instructions="paraphrase", num_workers=2, backend="serial",
+                                            episodes=2, repeats=1, progress=False))
+    result = evaluator.evaluate(idle, [task], identify=identify)
+    assert result["PushCube"].tolist() == [0.0]
+    words = list(push.paraphrase_ids[:2])  # seed 1000000 the first wording, 1000001 the second
+    assert asked == [words] and all(g == words for g in given)
+    assert evaluator.lookup["PushCube"] == {
+        "accuracy": 0.0, "picked": {"PullCube": 2}, "ambiguous": 2,
+        "episodes": [[1000000, words[0], "PullCube", True], [1000001, words[1], "PullCube", True]]}

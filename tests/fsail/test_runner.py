@@ -118,6 +118,15 @@ def test_every_method_runs_and_shares_the_base_session(method, tiny_suite, demo_
     if method == "replay":
         assert saved["replay_memory"] == {"per_task": 2, "episodes": {"PushCube": 2, "PullCube": 2}}
     assert result["acc_matrix"] == saved["acc_matrix"]
+    if method in ("tsp", "topic"):  # they find each episode's task themselves: every pick is logged
+        assert saved["lookup_accuracy"] == 1.0
+        assert saved["lookup_per_session"] == {"0": {"PushCube": 1.0, "PullCube": 1.0},
+                                               "1": {"PushCube": 1.0, "PullCube": 1.0, "PickCube": 1.0}}
+        seed, instruction, picked, ambiguous = saved["lookup"]["1"]["PickCube"]["episodes"][0]
+        assert (seed, picked, ambiguous) == (1000000, "PickCube", False)
+        assert instruction == tiny_suite.task("PickCube").instruction_id
+    else:
+        assert saved["lookup_accuracy"] is None
 
 
 def test_shot_seed_diagnostic_rolls_out_each_new_task_from_its_own_shots(tiny_suite, demo_cache, encoder, tmp_path):

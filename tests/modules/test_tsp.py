@@ -113,3 +113,82 @@ def test_lookup_finds_the_task_of_held_out_paraphrases(encoder, suite_file):
     hits = sum(f == slot for (slot, _), f in zip(paraphrases, found))
     # measured: 11/15 (mini) and 32/45 (fsail15); chance is 1/5 and 1/15 (tools/bench_lookup.py)
     assert hits / len(paraphrases) >= 0.65, f"{hits}/{len(paraphrases)} paraphrases found their task"
+
+
+def test_the_margin_rule_reports_an_instruction_between_two_tasks(encoder):
+    instructions = ["push the cube to the goal region", "pull the cube back to the goal region",
+                    "move the cube to the goal region"]
+    lookup = InstructionTaskLookup(instructions, encoder, margin=0.05)
+    lookup.register(0, [0])
+    lookup.register(1, [1])
+    picked, gap, ambiguous = lookup.resolve(torch.tensor([0, 1, 2]))
+    assert picked[:2].tolist() == [0, 1] and not ambiguous[:2].any()  # its own words: clear
+    assert ambiguous[2] and gap[2] < 0.05  # equally far from both
+    off = InstructionTaskLookup(instructions, encoder)
+    off.register(0, [0])
+    off.register(1, [1])
+    assert not off.resolve(torch.tensor(2))[2]  # the rule off
+
+
+def _scene_lookup(suite, cache, encoder):
+    """The lookup TSP builds: every suite wording, the layout and the scene keys of each task's
+    real demos."""
+    from topic_rl.data.generate import demo_entry
+    from topic_rl.data.store import load_demos
+    from topic_rl.modules.tsp import observation_signature
+
+    lookup = InstructionTaskLookup(suite.instructions, encoder)
+    for slot, task in enumerate(suite.tasks):
+        demos = load_demos(demo_entry(task, cache))
+        lookup.register(slot, [task.instruction_id, *task.paraphrase_ids], observation_signature(demos["observation"]))
+        lookup.register_scene(slot, demos["observation"], demos["episode"])
+    return lookup
+
+
+def test_lookup_tells_tasks_of_one_layout_apart_by_their_scenes(tiny_suite, demo_cache, encoder):
+    """PushCube and PullCube have the same state entries, and wordings such as "move the cube
+    onto the target" fit both: their demos' goals lie on opposite sides of the cube."""
+    from topic_rl.envs import make_env
+
+    lookup = _scene_lookup(tiny_suite, demo_cache, encoder)
+    state = lookup.state_dict()
+    again = InstructionTaskLookup(tiny_suite.instructions, encoder)
+    again.load_state_dict(state)  # the scene keys travel with the strategy's checkpoint
+    neutral = tiny_suite.instructions.index("move the block to the goal")  # PushCube's, but fits both
+    for slot, task in enumerate(tiny_suite.tasks[:2]):
+        env = make_env(task, tiny_suite)
+        try:
+            starts = [env.reset(TensorDict({"episode_seed": torch.tensor(s)}, []))["observation"].clone()
+                      for s in task.eval_seeds]
+        finally:
+            env.close()
+        for obs in starts:
+            for lk in (lookup, again):
+                assert lk.lookup([neutral], None) == [0]  # the words alone: PushCube's paraphrase
+                assert int(lk.resolve(torch.tensor(neutral), observation=obs)[0]) == slot, task.name
+                td = TensorDict({"instruction": torch.tensor(task.instruction_id), "observation": obs}, [])
+                assert int(lk(td)["task_index"]) == slot
+
+
+@pytest.mark.slow
+def test_every_fsail15_task_is_found_from_wordings_it_never_registered(encoder):
+    """tools/bench_lookup.py's test: each task's held-out eval_paraphrases, with its real
+    observation layout (the scene keys of PushCube/PullCube need their demos: the bench)."""
+    from topic_rl.envs import make_env
+    from topic_rl.modules.tsp import observation_signature
+
+    suite = load_suite("envs/fsail15.yaml")
+    lookup = InstructionTaskLookup(suite.instructions, encoder)
+    layouts = {}
+    for slot, task in enumerate(suite.tasks):
+        env = make_env(task, suite)
+        try:
+            layouts[task.name] = observation_signature(env.reset()["observation"])
+        finally:
+            env.close()
+        lookup.register(slot, [task.instruction_id, *task.paraphrase_ids], layouts[task.name])
+    for slot, task in enumerate(suite.tasks):
+        if task.name in ("PushCube", "PullCube"):  # one layout: told apart by scene keys (the test above)
+            continue
+        found = lookup.lookup(list(task.eval_paraphrase_ids), layouts[task.name])
+        assert found == [slot] * len(found), (task.name, found)

@@ -164,6 +164,12 @@ class Strategy:
         """Method-specific results for ``results.json`` (JSON-able), e.g. TOPIC's graph."""
         return {}
 
+    def identify(self, td) -> list[tuple[str, bool]] | None:
+        """For a method that finds the task from the instruction and observation (TSP, TOPIC):
+        per row of ``td``, the task whose prompts and head act, and whether the pick was
+        ambiguous. ``None``: the method picks no task (one policy for all)."""
+        return None
+
     def describe(self) -> dict:
         """What a report records about the method."""
         return {"name": self.name, "memory_per_task": self.memory_per_task, "access": self.access,

@@ -15,7 +15,8 @@ task): after session 0 each base task uses its own ``(P_i, W_i)``; after session
 every seen task uses one head with its own prompts. ``topic`` makes that head the CES merge
 ``W_hat_j`` and starts the next task's head from it; ``tsp`` (the ablation) uses the newest
 trained ``W_j`` and fine-tunes it onward. The task, and so its prompts, is found from the
-instruction only (:class:`~topic_rl.modules.tsp.InstructionTaskLookup`).
+instruction (its suite wordings registered) and the observation's layout
+(:class:`~topic_rl.modules.tsp.InstructionTaskLookup`).
 
 ``task_heads=True`` (ours, not the paper's eq. 4) keeps instead the head each task got in the
 session it was learned: ``W_i`` for a base task, the merge ``W_hat_j`` (``topic``) or ``W_j``
@@ -76,6 +77,7 @@ from topic_rl.modules.tsp import (
     PromptFusion,
     TaskSpecificPrompts,
     add_task_prompts,
+    observation_signature,
 )
 
 TASK_KEY = "task_index"
@@ -159,7 +161,8 @@ class TSP(Strategy):
         if self.base_prompts and len(self.prompts.table):  # start where the encoder has seen prompts
             init = torch.stack(list(self.prompts.table.slots)).mean(0)
         slot = self.prompts.add_task(init)
-        self.lookup.register(slot, [task.instruction_id])
+        # every wording the suite gives the task; its observations' layout once its data is seen
+        self.lookup.register(slot, [task.instruction_id, *task.paraphrase_ids])
         self.slots[task.name] = slot
         return slot
 
@@ -181,6 +184,9 @@ class TSP(Strategy):
     def _train_task(self, task, slot, source, cfg, init: TensorDict, train_fusion: bool, session: int) -> None:
         """Train one task's prompts (slot ``slot``) and W (R frozen) from ``init``, then add its
         node. The policy's own W goes back to ``W_base`` afterwards."""
+        seen = source.task_buffer(task.name)[:]  # its layout and scene keys, for the task lookup
+        self.lookup.set_signature(slot, observation_signature(seen["observation"]))
+        self.lookup.register_scene(slot, seen["observation"], seen["episode"])
         assign_weights(self.policy, init)
         weights = [p.requires_grad_(True) for p in self._weight_params()]
         module = self._task_policy()
@@ -329,6 +335,12 @@ class TSP(Strategy):
         if self.sessions_done:
             self._freeze_backbone()
             self.fusion.requires_grad_(False)
+
+    @torch.no_grad()
+    def identify(self, td) -> list[tuple[str, bool]]:
+        names = {slot: name for name, slot in self.slots.items()}
+        picked, _, ambiguous = self.lookup.resolve(td.get("instruction"), observation=self.lookup.observation_of(td))
+        return [(names[int(p)], bool(a)) for p, a in zip(picked.reshape(-1), ambiguous.reshape(-1))]
 
     def extras(self) -> dict:
         """The task relation graph: node names and their prompt-descriptor cosine similarities."""

@@ -81,9 +81,16 @@ def make_parallel_env(
 
 def worker_env_fns(task: TaskSpec, suite: Suite, num_workers: int,
                    reset_seeds: list[int] | None = None, **kwargs) -> list:
-    """Picklable env constructors for ``num_workers`` workers, dealing ``reset_seeds`` out."""
+    """Picklable env constructors for ``num_workers`` workers, dealing ``reset_seeds`` (and
+    ``reset_instructions``, one per seed, if given) out."""
+    words = kwargs.pop("reset_instructions", None)
+
+    def dealt(values, w):
+        return None if values is None else list(values)[w::num_workers]
+
     return [
         functools.partial(_make_worker_env, task, suite,
-                          {**kwargs, "reset_seeds": None if reset_seeds is None else reset_seeds[w::num_workers]})
+                          {**kwargs, "reset_seeds": dealt(reset_seeds, w),
+                           **({"reset_instructions": dealt(words, w)} if words is not None else {})})
         for w in range(num_workers)
     ]

@@ -83,6 +83,8 @@ class ManiSkillEnv(EnvBase):
         reset_seeds: episode seeds that successive resets use, in order (one per
             sub-environment reset); a reset past the end raises. How fixed evaluation seeds
             reach the workers of a ``ParallelEnv``, which forwards no ``episode_seed`` entry.
+        reset_instructions: the ``instruction`` of each of those episodes (as many as
+            ``reset_seeds``): an evaluation that words each episode differently.
         env_kwargs: extra keyword arguments for ``gym.make``.
     """
 
@@ -100,6 +102,7 @@ class ManiSkillEnv(EnvBase):
         render_mode: str | None = None,
         action_dim: int | None = None,
         reset_seeds: Sequence[int] | None = None,
+        reset_instructions: Sequence[int] | None = None,
         env_kwargs: dict | None = None,
     ) -> None:
         import gymnasium as gym
@@ -149,6 +152,15 @@ class ManiSkillEnv(EnvBase):
         self._pending_seed: int | None = None
         self._reset_seeds = list(reset_seeds) if reset_seeds is not None else None
         self._next_reset_seed = 0
+        if reset_instructions is not None:
+            if self._reset_seeds is None or len(reset_instructions) != len(self._reset_seeds):
+                raise ValueError("reset_instructions needs reset_seeds of the same length (one "
+                                 f"instruction per episode), got {len(reset_instructions)} for "
+                                 f"{None if reset_seeds is None else len(reset_seeds)} seeds")
+            bad = [i for i in reset_instructions if not 0 <= i < num_instructions]
+            if bad:
+                raise ValueError(f"reset_instructions {bad} outside [0, {num_instructions})")
+        self._reset_instructions = None if reset_instructions is None else list(reset_instructions)
 
         obs, _ = self._env.reset(seed=0)
         space = base.single_action_space
@@ -226,6 +238,8 @@ class ManiSkillEnv(EnvBase):
                 "seeds; give as many seeds as episodes will be reset"
             )
         self._next_reset_seed = i + n
+        if self._reset_instructions is not None:  # these episodes' wordings
+            self._episode_instructions = self._reset_instructions[i : i + n]
         return self._reset_seeds[i : i + n]
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -241,6 +255,15 @@ class ManiSkillEnv(EnvBase):
                     seeds = [seeds[i] for i in idx.tolist()]
         if seeds is None:
             seeds = self._take_reset_seeds(self.num_envs if idx is None else len(idx))
+            if self._reset_instructions is not None:
+                words = torch.as_tensor(self._episode_instructions, dtype=torch.int64, device=self.device)
+                if not self._batched:
+                    self._instruction = words[0]
+                elif idx is None:
+                    self._instruction = words
+                else:
+                    self._instruction = self._instruction.clone()
+                    self._instruction[idx] = words
         seed: Any = None
         options: dict = {}
         if idx is not None:

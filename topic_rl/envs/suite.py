@@ -16,6 +16,7 @@ Example:
 
 from __future__ import annotations
 
+import difflib
 import re
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -44,7 +45,8 @@ _TASK_FIELDS = {
     "eval_repeats": (int, "a positive integer"),
 }
 _OPTIONAL_TASK_FIELDS = {"robot_uids": (str, "a ManiSkill robot id such as 'panda_stick'"),
-                         "keyframes": (str, "a key-frame rule: 'peract' (default) or 'path_error'")}
+                         "keyframes": (str, "a key-frame rule: 'peract' (default) or 'path_error'"),
+                         "eval_paraphrases": (list, "a list of instruction strings used only at test time")}
 KEYFRAME_RULES = ("peract", "path_error")
 _SUITE_FIELDS = {"name", "description", "defaults", "tasks", "shots", "sim_backend", "action_dim"}
 
@@ -79,6 +81,10 @@ class TaskSpec:
     eval_repeats: int
     instruction_id: int = 0
     paraphrase_ids: tuple[int, ...] = ()
+    # wordings never registered by a task lookup nor trained on (the lookup bench and
+    # eval.instructions=paraphrase use them); their ids follow every task's instructions
+    eval_paraphrases: tuple[str, ...] = ()
+    eval_paraphrase_ids: tuple[int, ...] = ()
     robot_uids: str | None = None
     keyframes: str = "peract"  # how key frames are found in its demos (topic_rl.data.keyposes)
 
@@ -144,7 +150,7 @@ class Suite:
     def task_of_instruction(self, instruction_id: int) -> TaskSpec:
         """The task an instruction (main or paraphrase) belongs to."""
         for t in self.tasks:
-            if instruction_id == t.instruction_id or instruction_id in t.paraphrase_ids:
+            if instruction_id in (t.instruction_id, *t.paraphrase_ids, *t.eval_paraphrase_ids):
                 return t
         raise KeyError(f"instruction id {instruction_id} is not in suite {self.name!r}")
 
@@ -201,6 +207,12 @@ def _resolve_task(path: Path, i: int, entry: Any, defaults: dict) -> dict:
             or len(set(para) | {task["instruction"]}) != len(para) + 1:
         raise SuiteError(path, f"{where}.paraphrases",
                          "at least 3 distinct non-empty strings, none equal to the instruction", para)
+    held_out = task.get("eval_paraphrases")
+    if held_out is not None and (not held_out or not all(isinstance(p, str) and p.strip() for p in held_out)
+                                 or len(set(held_out) | set(para) | {task["instruction"]})
+                                 != len(held_out) + len(para) + 1):
+        raise SuiteError(path, f"{where}.eval_paraphrases", "distinct non-empty strings, none equal to "
+                         "the instruction or one of its paraphrases", held_out)
     for key in ("max_episode_steps", "num_demos", "demo_seed_budget", "eval_episodes", "eval_repeats"):
         if task[key] <= 0:
             raise SuiteError(path, f"{where}.{key}", "a positive integer", task[key])
@@ -217,6 +229,28 @@ def _resolve_task(path: Path, i: int, entry: Any, defaults: dict) -> dict:
                          f"evaluation seeds disjoint from the demo seeds [{demo.start}, {demo.stop})",
                          f"[{ev.start}, {ev.stop})")
     return task
+
+
+def registered_env_ids() -> set[str]:
+    """Every env id ManiSkill's registry knows, the project's own tasks included."""
+    import mani_skill.envs  # noqa: F401  (registers ManiSkill's tasks)
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    import topic_rl.envs.tasks  # noqa: F401  (registers the project's own tasks)
+
+    return set(REGISTERED_ENVS)
+
+
+def check_env_id(path: str | Path, where: str, env_id: str) -> None:
+    """A :class:`SuiteError` naming ``env_id`` and the nearest registered ids if ManiSkill has no
+    such env (a typo would otherwise surface much later, as a planner that finds no solution)."""
+    known = registered_env_ids()
+    if env_id in known:
+        return
+    near = difflib.get_close_matches(env_id, sorted(known), n=3, cutoff=0.6)
+    hint = f"did you mean {' or '.join(repr(n) for n in near)}?" if near else \
+        f"none is close; {len(known)} ids are registered (mani_skill.utils.registration.REGISTERED_ENVS)"
+    raise SuiteError(path, where, f"an env id registered with ManiSkill ({hint})", env_id)
 
 
 def load_suite(path: str | Path) -> Suite:
@@ -273,15 +307,23 @@ def load_suite(path: str | Path) -> Suite:
     if backend not in ("cpu", "gpu", "auto"):
         raise SuiteError(path, "sim_backend", "'cpu', 'gpu' or 'auto'", backend)
 
+    for i, t in enumerate(resolved):
+        check_env_id(path, f"tasks[{i}] ({t['name']}).env_id", t["env_id"])
     instructions: list[str] = []
-    tasks = []
+    specs = []
     for t in resolved:
         iid = len(instructions)
         instructions.append(t["instruction"])
         pids = tuple(range(len(instructions), len(instructions) + len(t["paraphrases"])))
         instructions.extend(t["paraphrases"])
-        tasks.append(TaskSpec(**{**t, "paraphrases": tuple(t["paraphrases"])},
-                              instruction_id=iid, paraphrase_ids=pids))
+        specs.append((t, iid, pids))
+    tasks = []
+    for t, iid, pids in specs:  # held-out wordings last: the training instructions' ids stay put
+        held_out = tuple(t.get("eval_paraphrases") or ())
+        eids = tuple(range(len(instructions), len(instructions) + len(held_out)))
+        instructions.extend(held_out)
+        tasks.append(TaskSpec(**{**t, "paraphrases": tuple(t["paraphrases"]), "eval_paraphrases": held_out},
+                              instruction_id=iid, paraphrase_ids=pids, eval_paraphrase_ids=eids))
     if len(set(instructions)) != len(instructions):
         dup = sorted({s for s in instructions if instructions.count(s) > 1})
         raise SuiteError(path, "instructions", "instructions unique across tasks", dup)

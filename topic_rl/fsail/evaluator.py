@@ -38,6 +38,8 @@ from tqdm import tqdm
 from topic_rl.envs.factory import worker_env_fns
 from topic_rl.envs.suite import Suite, TaskSpec
 
+INSTRUCTIONS = ("train", "paraphrase")
+
 
 @dataclass
 class EvalConfig:
@@ -56,6 +58,7 @@ class EvalConfig:
     progress: bool = True
     action: str = "dense"  # "keypose": the policy's chunk is key poses, reached by KeyPoseEnv
     executor: dict | None = None  # ExecutorConfig fields (keypose)
+    instructions: str = "train"  # "paraphrase": each episode worded by one of the task's eval_paraphrases
 
     def __post_init__(self):
         # checked here, not when the first episode starts (after a whole training run)
@@ -65,6 +68,8 @@ class EvalConfig:
             raise ValueError("eval.temporal_ensemble averages control actions step by step; key "
                              "poses are re-queried at each arrival: set eval.temporal_ensemble=false")
         self.executor_config()  # a bad executor field fails now
+        if self.instructions not in INSTRUCTIONS:
+            raise ValueError(f"eval.instructions must be one of {INSTRUCTIONS}, got {self.instructions!r}")
         if self.backend not in ("parallel", "serial"):
             raise ValueError(f"eval.backend must be 'parallel' or 'serial', got {self.backend!r}")
         for name in ("episodes", "repeats", "steps_per_chunk"):
@@ -153,6 +158,17 @@ class Evaluator:
         self.suite = suite
         self.cfg = cfg or EvalConfig()
 
+    def instruction_of(self, task: TaskSpec, seed: int) -> int:
+        """The instruction an episode is worded with: the training one, or (``instructions=
+        "paraphrase"``) one of the task's held-out ``eval_paraphrases``, in turn by seed."""
+        if self.cfg.instructions == "train":
+            return task.instruction_id
+        if not task.eval_paraphrase_ids:
+            raise ValueError(f"{self.suite.path}: task {task.name} has no eval_paraphrases, which "
+                             "eval.instructions=paraphrase words its episodes with: add some to the suite file")
+        ids = task.eval_paraphrase_ids
+        return ids[(seed - task.eval_seed) % len(ids)]
+
     def seeds(self, task: TaskSpec, repeat: int) -> list[int]:
         n = self.cfg.episodes or task.eval_episodes
         start = task.eval_seed + repeat * n
@@ -161,8 +177,12 @@ class Evaluator:
                              f"{repeat} run past its {len(task.eval_seeds)} evaluation seeds")
         return list(range(start, start + n))
 
-    def run_episodes(self, policy, task: TaskSpec, seeds: list[int]) -> torch.Tensor:
+    def run_episodes(self, policy, task: TaskSpec, seeds: list[int], identify=None) -> torch.Tensor:
         """``success_once`` (bool ``[len(seeds)]``, in seed order) of the policy on ``seeds``.
+
+        ``identify`` (a strategy's :meth:`~topic_rl.continual.base.Strategy.identify`) is
+        asked at every episode's start which task it takes the episode for; the answers, in
+        seed order, are in ``self.picks`` afterwards: ``[(seed, instruction, task, ambiguous)]``.
 
         An ``nn.Module`` policy acts in eval mode (no training-time observation noise or
         dropout) and gets its own modes back afterwards. A stochastic policy (a diffusion
@@ -171,11 +191,22 @@ class Evaluator:
         afterwards.
         """
         with eval_mode(policy), seeded_draws(policy, seeds[0] if seeds else 0):
-            return self._run_episodes(policy, task, seeds)
+            return self._run_episodes(policy, task, seeds, identify)
 
-    def _run_episodes(self, policy, task: TaskSpec, seeds: list[int]) -> torch.Tensor:
+    def _run_episodes(self, policy, task: TaskSpec, seeds: list[int], identify=None) -> torch.Tensor:
         workers = max(1, min(self.cfg.num_workers, len(seeds)))
-        fns = worker_env_fns(task, self.suite, workers, seeds, executor=self.cfg.executor_config())
+        words = [self.instruction_of(task, s) for s in seeds]
+        extra = {"reset_instructions": words} if self.cfg.instructions != "train" else {}
+        fns = worker_env_fns(task, self.suite, workers, seeds, executor=self.cfg.executor_config(), **extra)
+        picks: list = [None] * len(seeds)
+
+        def ask(rows: torch.Tensor, td: TensorDictBase) -> None:  # which task each new episode is taken for
+            answers = None if identify is None else identify(td)
+            if answers is None:  # a method that picks no task
+                return
+            for w, (name, ambiguous) in zip(rows.tolist(), answers):
+                i = w + int(episode[w]) * workers
+                picks[i] = (seeds[i], words[i], name, ambiguous)
         serial = workers == 1 or self.cfg.backend == "serial"
         tic = time.perf_counter()
         # torchrl's batched envs (and the in-process worker envs) reset this process's torch
@@ -196,6 +227,7 @@ class Evaluator:
         try:
             td = env.reset()
             self.startup_s = time.perf_counter() - tic  # env start-up + first reset
+            ask(active.nonzero().flatten(), td[active])
             while active.any():
                 td.set("action", executor.act(policy, td))
                 td.set("_step", active.clone())
@@ -218,11 +250,13 @@ class Evaluator:
                     if more.any():
                         reset = env.reset(td.clone(False).set("_reset", more.unsqueeze(-1)))
                         td[more] = reset[more]
+                        ask(more.nonzero().flatten(), td[more])
                     executor.reset(ended)
         finally:
             bar.close()
             env.close()
             torch.set_num_threads(threads)
+        self.picks = picks if any(p is not None for p in picks) else []
         return results
 
     def play_episode(self, policy, task: TaskSpec, seed: int, on_step=None,
@@ -235,7 +269,7 @@ class Evaluator:
         from topic_rl.envs.factory import make_env
 
         env = make_env(task, self.suite, render_mode="rgb_array" if render else None,
-                       executor=self.cfg.executor_config())
+                       executor=self.cfg.executor_config(), instruction_id=self.instruction_of(task, seed))
         executor = ChunkExecutor(1, self.cfg)
         success = False
 
@@ -273,22 +307,33 @@ class Evaluator:
         imageio.mimsave(path, frames, fps=20)
         return success
 
-    def evaluate(self, policy, tasks) -> TensorDict:
+    def evaluate(self, policy, tasks, identify=None) -> TensorDict:
         """Success rate per repeat for each task: ``{task name: [repeats]}``.
+
+        With ``identify`` (see :meth:`run_episodes`), ``self.lookup`` holds afterwards, per
+        task, how often the strategy took its episodes for it (``accuracy``), what it took
+        them for (``picked``: task -> episodes) and how many picks were ambiguous.
 
         All repeats of a task run on one set of envs (started once per task). With
         ``video_dir`` set, the first ``video_episodes`` evaluation episodes of each task are
         also recorded there (``<task>_seed<seed>.mp4``).
         """
-        out = {}
+        out, self.lookup = {}, {}
         for task in tasks:
             if self.cfg.video_dir:
                 for seed in self.seeds(task, 0)[: self.cfg.video_episodes]:
                     self.record_video(policy, task, seed, Path(self.cfg.video_dir) / f"{task.name}_seed{seed}.mp4")
             repeats = self.cfg.repeats or task.eval_repeats
             seeds = [s for r in range(repeats) for s in self.seeds(task, r)]
-            success = self.run_episodes(policy, task, seeds).float()
+            success = self.run_episodes(policy, task, seeds, identify).float()
             out[task.name] = success.reshape(repeats, -1).mean(-1)
+            if self.picks:
+                names = [p[2] for p in self.picks]
+                self.lookup[task.name] = {
+                    "accuracy": sum(n == task.name for n in names) / len(names),
+                    "picked": {n: names.count(n) for n in sorted(set(names))},
+                    "ambiguous": sum(p[3] for p in self.picks),
+                    "episodes": [list(p) for p in self.picks]}  # [seed, instruction, task, ambiguous]
         return TensorDict(out, batch_size=[])
 
 

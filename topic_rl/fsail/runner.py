@@ -103,6 +103,7 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
     acc = torch.full((repeats, stream.num_sessions, len(tasks)), float("nan"))
     times: list[dict] = []
     shot_seed: dict[str, dict[str, float]] = {}  # session -> {new task: success from its shots' seeds}
+    lookup: dict[str, dict] = {}  # session -> {task: which task the method took its episodes for}
     start = 0
     ckpt_path = out_dir / CHECKPOINT
     if ckpt_path.is_file():
@@ -115,6 +116,7 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         strategy.load_state_dict(state["strategy"])
         acc, times, start = state["acc"], state["times"], state["completed"] + 1
         shot_seed = dict(state.get("shot_seed", {}))
+        lookup = dict(state.get("lookup", {}))
         torch.set_rng_state(state["rng"])
     last = stream.num_sessions - 1 if stop_after is None else min(stop_after, stream.num_sessions - 1)
 
@@ -142,7 +144,9 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         train_s = time.time() - tic
 
         tic = time.time()
-        row = _evaluate_session(strategy, evaluator, session, base)
+        row, picks = _evaluate_session(strategy, evaluator, session, base)
+        if picks:
+            lookup[str(t)] = picks
         for name, rates in row.items():
             acc[:, t, columns[name]] = rates[:repeats]
         if shot_seed_episodes and t > 0:
@@ -156,13 +160,13 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
                 logger.log_scalar(f"fsail/acc/{name}", float(acc[:, t, columns[name]].mean()), step=t)
         atomic_save({"completed": t, "acc": acc, "strategy": strategy.state_dict(),
                      "stream": stream.state_dict(), "rng": torch.get_rng_state(), "times": times,
-                     "fingerprint": fingerprint, "shot_seed": shot_seed}, ckpt_path)
+                     "fingerprint": fingerprint, "shot_seed": shot_seed, "lookup": lookup}, ckpt_path)
         result = make_result(acc[:, : t + 1], tasks, intro, stream, strategy, run_info, times,
-                             complete=t == stream.num_sessions - 1, shot_seed=shot_seed)
+                             complete=t == stream.num_sessions - 1, shot_seed=shot_seed, lookup=lookup)
         atomic_write_text(out_dir / "results.json", json.dumps(result, indent=1))
     if start > last:  # nothing left to run: the stored result
         result = make_result(acc[:, : last + 1], tasks, intro, stream, strategy, run_info, times,
-                             complete=last == stream.num_sessions - 1, shot_seed=shot_seed)
+                             complete=last == stream.num_sessions - 1, shot_seed=shot_seed, lookup=lookup)
     return result
 
 
@@ -189,20 +193,21 @@ def _shot_seed_success(strategy, evaluator, session, episodes: int) -> dict[str,
     return out
 
 
-def _evaluate_session(strategy, evaluator, session, base: Path | None) -> dict:
-    """``{task: success per repeat}`` on every seen task (session 0 shared through ``base``)."""
+def _evaluate_session(strategy, evaluator, session, base: Path | None) -> tuple[dict, dict]:
+    """``{task: success per repeat}`` on every seen task (session 0 shared through ``base``),
+    and, for a method that finds the task itself, what it took each task's episodes for."""
     fingerprint = _eval_fingerprint(evaluator)
     cache = base / "eval.json" if base is not None and getattr(strategy, "shares_base_eval", True) else None
     if cache is not None and cache.is_file():
         stored = _read(cache, "shared base evaluation")
         if fingerprints_match(stored["fingerprint"], fingerprint, evaluator.suite.path):
-            return {k: torch.tensor(v) for k, v in stored["success"].items()}
-    result = evaluator.evaluate(strategy.eval_policy(), session.seen_tasks)
+            return {k: torch.tensor(v) for k, v in stored["success"].items()}, {}
+    result = evaluator.evaluate(strategy.eval_policy(), session.seen_tasks, identify=strategy.identify)
     row = {k: v.float() for k, v in result.items()}
     if cache is not None:
         atomic_write_text(cache, json.dumps({"fingerprint": fingerprint,
                                              "success": {k: v.tolist() for k, v in row.items()}}))
-    return row
+    return row, dict(getattr(evaluator, "lookup", {}))
 
 
 def package_versions() -> dict:
@@ -229,8 +234,10 @@ def _json_safe(value):
 
 
 def make_result(acc: torch.Tensor, tasks, intro, stream, strategy, run_info: dict, times: list,
-                complete: bool, shot_seed: dict | None = None) -> dict:
+                complete: bool, shot_seed: dict | None = None, lookup: dict | None = None) -> dict:
     """The ``results.json`` content of a (possibly partial) run."""
+    episodes = [e for per_task in (lookup or {}).values() for v in per_task.values() for e in v["episodes"]]
+    found = {str(t): {name: v["accuracy"] for name, v in per_task.items()} for t, per_task in (lookup or {}).items()}
     sessions = acc.shape[1]
     mean, std = acc.mean(0), acc.std(0, unbiased=False)
     to_list = lambda m: [[None if torch.isnan(v) else round(float(v), 6) for v in row] for row in m]  # noqa: E731
@@ -251,6 +258,12 @@ def make_result(acc: torch.Tensor, tasks, intro, stream, strategy, run_info: dic
         "strategy": strategy.describe(),
         "extras": strategy.extras(),
         "shot_seed_success": shot_seed or None,
+        # the task each episode was taken for (TSP/TOPIC find it from the instruction)
+        "lookup_accuracy": None if not episodes else round(
+            sum(e[2] == name for per_task in lookup.values() for name, v in per_task.items()
+                for e in v["episodes"]) / len(episodes), 6),
+        "lookup_per_session": found or None,
+        "lookup": lookup or None,
         "replay_memory": {"per_task": stream.memory.per_task, "episodes": memory} if memory else None,
         "config": run_info.get("config"),
         "versions": package_versions(),

@@ -52,8 +52,9 @@ fi
 installed_torch=$("$VENV/bin/python" -c "import torch; print(torch.__version__)")
 mkdir -p "$VENV/etc"
 echo "torch==$installed_torch" > "$VENV/etc/topic_rl_constraints.txt"
-# 3. The package and its pinned stack (pyproject.toml), with the dev tools.
-pip install -c "$VENV/etc/topic_rl_constraints.txt" -e ".[dev]"
+# 3. The package and its pinned stack (pyproject.toml), with the dev tools and the grid's
+#    launchers (pure Python, small).
+pip install -c "$VENV/etc/topic_rl_constraints.txt" -e ".[dev,cluster]"
 pip check || { echo "setup: pip check failed" >&2; exit 1; }
 
 # 4. Vulkan for SAPIEN (no-op where a working device exists).

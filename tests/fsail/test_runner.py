@@ -208,3 +208,56 @@ def test_every_method_runs_on_key_pose_actions(method, tiny_suite, demo_cache, e
         w_base = TensorDict(state["w_base"], []).flatten_keys(".")
         grip = next(v for k, v in w_base.items() if k.endswith("proto_gripper"))
         assert (grip[used].abs() > 1).all() and (grip[~used].abs() < 1).all()
+
+
+JOB = """
+import hashlib, json, sys
+import torch
+import topic_rl
+from topic_rl.continual import make_strategy
+from topic_rl.continual.trainer import BCConfig
+from topic_rl.envs import load_suite
+from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+from topic_rl.fsail.runner import run_fsail
+from topic_rl.fsail.stream import FSAILStream
+from topic_rl.modules.policy import make_policy
+from topic_rl.modules.text import FrozenTextEncoder
+
+from pathlib import Path
+
+suite_path, cache, base, out = map(Path, sys.argv[1:])
+torch.set_num_threads(1)
+torch.manual_seed(0)
+suite, encoder = load_suite(suite_path), FrozenTextEncoder()
+policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=4, width=32, depth=1)
+strategy = make_strategy("finetune", policy, encoder, base=BCConfig(steps=40, batch_size=32, progress=False),
+                         session=BCConfig(steps=20, batch_size=16, warmup_steps=5, progress=False))
+stream = FSAILStream(suite, shots=1, seed=0, horizon=4, root=cache)
+evaluator = Evaluator(suite, EvalConfig(episodes=1, repeats=1, num_workers=1, progress=False))
+result = run_fsail(strategy, stream, evaluator, out_dir=out, base_dir=base, stop_after=0, run_info={"method": "finetune"})
+digest = hashlib.sha256(b"".join(v.numpy().tobytes() for v in policy.state_dict().values()
+                                 if isinstance(v, torch.Tensor))).hexdigest()
+print(json.dumps({"trained": "shared_base" not in result["wall_times"][0], "weights": digest,
+                  "acc": result["acc_matrix"]}))
+"""
+
+
+@pytest.mark.slow  # 30-60 s: three processes on two cores
+def test_jobs_started_together_train_the_shared_base_once(tiny_suite_path, demo_cache, tmp_path):
+    """Three grid jobs (processes) start at once on one base folder: one trains and evaluates
+    the base session, the others wait and load it, bit for bit."""
+    import subprocess
+    import sys
+
+    base = tmp_path / "base"
+    procs = [subprocess.Popen([sys.executable, "-c", JOB, str(tiny_suite_path), str(demo_cache), str(base),
+                               str(tmp_path / f"job{i}")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(3)]
+    outs = []
+    for proc in procs:
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr[-3000:]
+        outs.append(json.loads(stdout.strip().splitlines()[-1]))
+    assert sum(o["trained"] for o in outs) == 1
+    assert len({o["weights"] for o in outs}) == 1 and len({json.dumps(o["acc"]) for o in outs}) == 1
+    assert sorted(p.name for p in base.iterdir()) == ["base.lock", "eval.json", "eval.lock", "policy.pt"]

@@ -11,15 +11,22 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 
-def test_grid_runs_methods_and_writes_the_report(tmp_path, tiny_suite_path, demo_cache):
+def _grid(out, tiny_suite_path, demo_cache, *overrides):
     env = {**os.environ, "TOPIC_RL_CACHE": str(demo_cache), "TQDM_DISABLE": "1"}
-    out = tmp_path / "grid"
     cmd = [sys.executable, "recipes/grid.py", f"suite={tiny_suite_path}", f"out_root={out}",
            "method=finetune,topic", "shots=1", "seed=0", "train.steps=10", "train.batch_size=16",
            "session.steps=5", "session.batch_size=8", "policy.width=32", "policy.depth=1",
-           "eval.episodes=1", "eval.repeats=1", "eval.num_workers=1", "logger.backend=csv"]
+           "eval.episodes=1", "eval.repeats=1", "eval.num_workers=1", "logger.backend=csv", *overrides]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def test_grid_runs_methods_on_local_workers_and_writes_the_report(tmp_path, tiny_suite_path, demo_cache):
+    """Two jobs at once (the joblib launcher, hydra/launcher=local): the first to take the base
+    session's lock trains it, the other waits and loads it."""
+    out = tmp_path / "grid"
+    proc = _grid(out, tiny_suite_path, demo_cache, "hydra/launcher=local")
     for method in ("finetune", "topic"):
         result = json.loads((out / method / "1shot" / "seed0" / "results.json").read_text())
         assert result["complete"] and result["method"] == method
@@ -32,6 +39,19 @@ def test_grid_runs_methods_and_writes_the_report(tmp_path, tiny_suite_path, demo
                  "similarity_tiny_1shot_topic.png"):
         assert (report / name).is_file(), name
     assert "| finetune |" in proc.stdout and "Average Acc." in proc.stdout
+    trained = [json.loads((out / m / "1shot" / "seed0" / "results.json").read_text())["wall_times"][0]
+               for m in ("finetune", "topic")]
+    assert sum("shared_base" not in t for t in trained) == 1
+
+
+@pytest.mark.slow
+def test_local_workers_give_the_sequential_grids_matrices(tmp_path, tiny_suite_path, demo_cache):
+    _grid(tmp_path / "serial", tiny_suite_path, demo_cache)
+    _grid(tmp_path / "workers", tiny_suite_path, demo_cache, "hydra/launcher=local")
+    for method in ("finetune", "topic"):
+        a, b = (json.loads((tmp_path / run / method / "1shot" / "seed0" / "results.json").read_text())
+                for run in ("serial", "workers"))
+        assert a["acc_per_repeat"] == b["acc_per_repeat"], method
 
 
 @pytest.mark.slow

@@ -22,6 +22,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
@@ -32,7 +33,7 @@ import torch
 
 from topic_rl.fsail.metrics import metrics_over_repeats
 from topic_rl.fsail.stream import FSAILStream
-from topic_rl.io import atomic_save, atomic_write_text
+from topic_rl.io import atomic_save, atomic_write_text, exclusive
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -128,15 +129,18 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         tic = time.time()
         strategy.begin_session(session)
         base = Path(base_dir) if base_dir is not None and t == 0 else None
-        if base is not None and (base / "policy.pt").is_file():
-            strategy.load_base_state(_read(base / "policy.pt", "shared base session"))
-            train_stats = {"shared_base": str(base)}
-        else:
-            ckpt = (base / "train.pt") if base is not None else out_dir / f"session{t}_train.pt"
-            train_stats = strategy.fit(session, checkpoint=ckpt)
-            if base is not None:
-                atomic_save(strategy.base_state(), base / "policy.pt")
-            ckpt.unlink(missing_ok=True)
+        # jobs started together train a shared base once: the others wait, then load it
+        with exclusive(base / "base.lock", f"the shared base session {base}") if base is not None \
+                else contextlib.nullcontext():
+            if base is not None and (base / "policy.pt").is_file():
+                strategy.load_base_state(_read(base / "policy.pt", "shared base session"))
+                train_stats = {"shared_base": str(base)}
+            else:
+                ckpt = (base / "train.pt") if base is not None else out_dir / f"session{t}_train.pt"
+                train_stats = strategy.fit(session, checkpoint=ckpt)
+                if base is not None:
+                    atomic_save(strategy.base_state(), base / "policy.pt")
+                ckpt.unlink(missing_ok=True)
         # what end_session draws must not depend on whether fit trained or loaded the base
         torch.manual_seed(stream.seed * 1000 + t + 500_000)
         stream.reseed(session, salt=29)
@@ -196,8 +200,15 @@ def _shot_seed_success(strategy, evaluator, session, episodes: int) -> dict[str,
 def _evaluate_session(strategy, evaluator, session, base: Path | None) -> tuple[dict, dict]:
     """``{task: success per repeat}`` on every seen task (session 0 shared through ``base``),
     and, for a method that finds the task itself, what it took each task's episodes for."""
-    fingerprint = _eval_fingerprint(evaluator)
     cache = base / "eval.json" if base is not None and getattr(strategy, "shares_base_eval", True) else None
+    if cache is None:
+        return _evaluate_seen(strategy, evaluator, session, None)
+    with exclusive(base / "eval.lock", f"the shared base evaluation {cache}"):  # evaluated once
+        return _evaluate_seen(strategy, evaluator, session, cache)
+
+
+def _evaluate_seen(strategy, evaluator, session, cache: Path | None) -> tuple[dict, dict]:
+    fingerprint = _eval_fingerprint(evaluator)
     if cache is not None and cache.is_file():
         stored = _read(cache, "shared base evaluation")
         if fingerprints_match(stored["fingerprint"], fingerprint, evaluator.suite.path):

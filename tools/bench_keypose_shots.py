@@ -2,7 +2,8 @@
 session's plain fine-tuning does it, from a trained base session.
 
 No continual method: the policy (the recipes' architecture and ``policy.action=keypose``) is
-trained on the first ``--shots`` cached demos of one task and evaluated from the task's
+trained on the first ``--shots`` cached demos of one task (or, with ``--shot-seed``, the ones an
+FSAIL run with that seed draws in the task's session) and evaluated from the task's
 evaluation seeds. From scratch (the default) it measures what the key-pose head and executor
 learn from that many demos by themselves; with ``--base-policy`` (a shared base session's
 ``policy.pt``, as ``recipes/fsail.py`` writes it under ``<out_root>/base/``) every weight
@@ -43,6 +44,9 @@ def main(argv=None) -> int:
     parser.add_argument("--samples", default="arrivals", choices=["arrivals", "all"])
     parser.add_argument("--obs-noise", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--shot-seed", type=int, default=None,
+                        help="draw the shots as an FSAIL run with this seed draws them in the task's "
+                             "session (default: the first demos)")
     # the recipes' key-pose policy by default (recipes/config/fsail.yaml, policy.*)
     parser.add_argument("--positions", default="tcp", choices=["world", "tcp"],
                         help="the state tokenizer's positions (tcp: the scene seen from the gripper)")
@@ -57,7 +61,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization
-    from topic_rl.data.buffers import ActionTargets, SessionReplayBuffers, select_episodes
+    from topic_rl.data.buffers import (
+        ActionTargets,
+        SessionReplayBuffers,
+        draw_shots,
+        select_episodes,
+    )
     from topic_rl.data.generate import demo_entry
     from topic_rl.data.store import load_demos
     from topic_rl.envs import load_suite
@@ -68,7 +77,12 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     suite = load_suite(args.suite)
     task = suite.task(args.task)
-    demos = select_episodes(load_demos(demo_entry(task)), list(range(args.shots)))
+    if args.shot_seed is None:
+        episodes = list(range(args.shots))
+    else:  # the draw of the task's own session (base tasks: session 0)
+        session = 1 + suite.incremental_tasks.index(task) if task.split == "incremental" else 0
+        episodes = draw_shots(task.num_demos, args.shots, args.shot_seed, session)
+    demos = select_episodes(load_demos(demo_entry(task)), episodes)
     buffers = SessionReplayBuffers(ActionTargets("keypose", 1, samples=args.samples),
                                    action_dim=suite.action_dim, seed=args.seed)
     part = buffers.add_session(0, {task.name: demos}, {task.name: task.instruction_id},
@@ -99,7 +113,7 @@ def main(argv=None) -> int:
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "samples": args.samples, "steps": args.steps,
            "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "lr": args.lr,
-           "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
+           "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")
     print(json.dumps(out))

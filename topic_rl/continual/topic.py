@@ -101,6 +101,8 @@ class TSP(Strategy):
             tokens attend to the prompts (module docstring).
         prompt_gate: a per-task gate on the prompts' contribution, starting at zero.
         base_prompts: train the base tasks' prompts in stage 1 too (module docstring).
+        lookup_margin: the task lookup's margin rule (picks closer than this are counted as
+            ambiguous in ``results.json``; 0: off).
     """
 
     name = "tsp"
@@ -113,7 +115,7 @@ class TSP(Strategy):
                  temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
                  weight_scope: str = "head", new_task_init: str = "current",
                  prompt_attention: str = "full", prompt_gate: bool = False, base_prompts: bool = False,
-                 **kwargs):
+                 lookup_margin: float = 0.0, **kwargs):
         super().__init__(policy, encoder, **kwargs)
         require_positive(num_prompts=num_prompts, stage2_steps=stage2_steps, descriptor_samples=descriptor_samples)
         width = policy_width(policy)
@@ -124,7 +126,7 @@ class TSP(Strategy):
         policy_encoder(policy).prompt_attention = prompt_attention
         self.prompt_attention, self.prompt_gate = prompt_attention, prompt_gate
         self.base_prompts = base_prompts
-        self.lookup = InstructionTaskLookup(instructions_of(policy), encoder, out_key=TASK_KEY)
+        self.lookup = InstructionTaskLookup(instructions_of(policy), encoder, out_key=TASK_KEY, margin=lookup_margin)
         self.graph = TaskRelationGraph(relation, temperature)
         self.lambda1, self.lambda2, self.ces_normalize = lambda1, lambda2, ces_normalize
         self.stage2_cfg = replace(self.session_cfg, steps=stage2_steps) if stage2_steps else self.session_cfg
@@ -360,6 +362,8 @@ class TSP(Strategy):
             out.update(prompt_attention=self.prompt_attention, prompt_gate=self.prompt_gate)
         if self.base_prompts:
             out["base_prompts"] = True
+        if self.lookup.margin:  # absent by default: older runs resume
+            out["lookup_margin"] = self.lookup.margin
         if self.use_ces:
             out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation,
                        ces_normalize=self.ces_normalize)

@@ -60,17 +60,22 @@ def run(cfg: DictConfig) -> float:
     strategy = make_strategy(cfg.method.name, policy, encoder, base=bc_config(cfg.train),
                              session=bc_config(cfg.session), logger=logger,
                              **OmegaConf.to_container(cfg.method.options, resolve=True))
+    wordings = cfg.get("wordings", "instruction")
     stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=make_targets(cfg),
-                         memory_per_task=strategy.memory_per_task, access=strategy.access)
+                         memory_per_task=strategy.memory_per_task, access=strategy.access, wordings=wordings)
     evaluator = Evaluator(suite, make_eval_config(cfg))
     suite_text = Path(suite.path).read_text()
     extra = [] if suite is full_suite else [cfg.base_tasks]
+    if wordings != "instruction":  # the base session trains on them too: its own folder
+        extra.append({"wordings": wordings})
     signature = strategy.base_signature()
     if signature is not None:  # a method-specific base session gets its own folder
         extra.append(signature)
     base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)
     base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
-    identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes")])
+    # settings that change no result, and wordings at its default (runs from before it resume)
+    identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes")
+                                           and not (k == "wordings" and cfg[k] == "instruction")])
     result = run_fsail(strategy, stream, evaluator, out_dir=out, logger=logger, base_dir=base_dir,
                        run_info={"config": OmegaConf.to_container(cfg, resolve=True),
                                  "identity": OmegaConf.to_container(identity, resolve=True)},

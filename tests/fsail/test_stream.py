@@ -51,3 +51,33 @@ def test_resumed_stream_draws_the_same_batches(tiny_suite, demo_cache):
     assert a.memory.kept == b.memory.kept
     assert (s1a.partition.sample(8)["action_chunk"] == s1b.partition.sample(8)["action_chunk"]).all()
     assert (s1a.memory.sample(8)["action_chunk"] == s1b.memory.sample(8)["action_chunk"]).all()
+
+
+def test_paraphrase_wordings_reach_every_sample_source_but_never_held_out_ones(tiny_suite, demo_cache):
+    import torch
+
+    def words(batch):
+        return set(torch.cat([td["instruction"].reshape(-1) for td in batch.tensordicts]).tolist())
+
+    push, pull, pick = (tiny_suite.task(n) for n in ("PushCube", "PullCube", "PickCube"))
+    plain = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache)
+    assert words(plain.session(0).partition.sample(64)) == {push.instruction_id, pull.instruction_id}
+    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, memory_per_task=1, root=demo_cache,
+                         wordings="paraphrases")
+    s0 = stream.session(0)
+    wordings = {t.name: {t.instruction_id, *t.paraphrase_ids} for t in (push, pull, pick)}
+    assert words(s0.partition.sample(256)) == wordings["PushCube"] | wordings["PullCube"]
+    for td in s0.partition.sample(64).tensordicts:  # each task's own wordings only
+        name = tiny_suite.task_of_instruction(int(td["instruction"].reshape(-1)[0])).name
+        assert set(td["instruction"].reshape(-1).tolist()) <= wordings[name]
+    s1 = stream.session(1)
+    assert words(s1.partition.sample(64)) == wordings["PickCube"]
+    assert words(s1.memory.sample(256)) == wordings["PushCube"] | wordings["PullCube"]
+    # the same seed draws the same wordings (they come from the partition's generator)
+    again = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache, wordings="paraphrases")
+    a = again.session(0).partition.sample(32)
+    b = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache,
+                    wordings="paraphrases").session(0).partition.sample(32)
+    assert all((x["instruction"] == y["instruction"]).all() for x, y in zip(a.tensordicts, b.tensordicts))
+    with pytest.raises(ValueError, match="wordings must be one of"):
+        FSAILStream(tiny_suite, shots=1, root=demo_cache, wordings="eval_paraphrases")

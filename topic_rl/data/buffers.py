@@ -25,6 +25,7 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -105,17 +106,24 @@ class TaskReplayBuffer(TensorDictReplayBuffer):
     """One task's demo transitions (with action chunks) in a TorchRL replay buffer.
 
     Observations stay where they are (memory-mapped demos are not read into memory); only
-    the action chunks, ``H`` times the actions, are built in memory.
+    the action chunks, ``H`` times the actions, are built in memory. ``instruction`` is the
+    task's instruction index, or several (its wordings): each sampled transition then gets
+    one of them, drawn with the buffer's generator (stored transitions keep the first).
     """
 
-    def __init__(self, demos: TensorDictBase, *, horizon: int | ActionTargets, instruction: int,
+    def __init__(self, demos: TensorDictBase, *, horizon: int | ActionTargets, instruction: int | Sequence[int],
                  action_dim: int | None = None, name: str = "", generator=None,
                  keyframe_rule: str | None = None):
         # a shallow copy: the new entries must not be written into the cached demos
         td = TensorDict({k: demos.get(k) for k in demos.keys()}, batch_size=demos.batch_size)
         td = as_targets(horizon).add(td, action_dim, keyframe_rule)
-        td["instruction"] = torch.full(td.batch_size, instruction, dtype=torch.int64)
+        self.instructions = torch.as_tensor([instruction] if isinstance(instruction, int) else list(instruction),
+                                            dtype=torch.int64)
+        if not len(self.instructions):
+            raise ValueError(f"task {name!r}: no instruction index")
+        td["instruction"] = torch.full(td.batch_size, int(self.instructions[0]), dtype=torch.int64)
         super().__init__(storage=TensorStorage(td), sampler=RandomSampler(), generator=generator)
+        self._wording_generator = generator
         self.name = name
         self.num_episodes = int(td["episode"].max()) + 1 if len(td) else 0
         self._locked_in_session: int | None = None
@@ -138,7 +146,11 @@ class TaskReplayBuffer(TensorDictReplayBuffer):
 
     def sample(self, *args, **kwargs):
         self._check()
-        return super().sample(*args, **kwargs)
+        batch = super().sample(*args, **kwargs)
+        if len(self.instructions) > 1:  # one of the task's wordings per sample
+            pick = torch.randint(len(self.instructions), batch.batch_size, generator=self._wording_generator)
+            batch.set("instruction", self.instructions[pick])
+        return batch
 
     def __getitem__(self, index):
         self._check()
@@ -230,11 +242,12 @@ class SessionReplayBuffers:
         self._partitions: dict[int, SessionPartition] = {}
 
     def add_session(self, session: int, demos: dict[str, TensorDictBase],
-                    instructions: dict[str, int], generator: torch.Generator | None = None,
+                    instructions: dict[str, int | Sequence[int]], generator: torch.Generator | None = None,
                     keyframe_rules: dict[str, str] | None = None) -> SessionPartition:
         """Make session ``session``'s partition from ``{task name: demo TensorDict}``.
 
-        ``instructions`` maps each task to its instruction index in the suite's table;
+        ``instructions`` maps each task to its instruction index in the suite's table (or to
+        several: its wordings, one drawn per sample);
         ``generator`` (default: the shared one) draws this partition's batches;
         ``keyframe_rules`` a task's own key-frame rule (key-pose targets).
         """

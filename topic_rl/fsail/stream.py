@@ -48,6 +48,9 @@ def _generator(seed: int, session: int, salt: int = 0) -> torch.Generator:
     return torch.Generator().manual_seed(int(seed) * 1_000_003 + int(session) * 101 + salt)
 
 
+WORDINGS = ("instruction", "paraphrases")
+
+
 class MemoryBoundError(ValueError):
     """A replay memory asked to hold more demos of a task than it declared."""
 
@@ -60,11 +63,12 @@ class ReplayMemory:
     rebuilt from the demo cache on resume).
     """
 
-    def __init__(self, per_task: int, *, horizon: int, action_dim: int | None, seed: int = 0):
+    def __init__(self, per_task: int, *, horizon: int, action_dim: int | None, seed: int = 0, wordings=None):
         if per_task < 1:
             raise ValueError(f"a replay memory must hold at least 1 demo per task, got {per_task}")
         self.per_task = per_task
         self.horizon, self.action_dim, self.seed = horizon, action_dim, seed
+        self.wordings = wordings or (lambda task: task.instruction_id)  # task -> its instruction index(es)
         self._tasks: dict[str, TaskReplayBuffer] = {}
         self.kept: dict[str, dict] = {}  # task -> {"session": s, "episodes": [...]}
         self._generator = _generator(seed, 0, salt=7)
@@ -76,7 +80,7 @@ class ReplayMemory:
         if task.name in self._tasks:
             raise MemoryBoundError(f"task {task.name} is already in the replay memory")
         self._tasks[task.name] = TaskReplayBuffer(
-            select_episodes(demos, episodes), horizon=self.horizon, instruction=task.instruction_id,
+            select_episodes(demos, episodes), horizon=self.horizon, instruction=self.wordings(task),
             action_dim=self.action_dim, name=task.name, generator=self._generator,
             keyframe_rule=task.keyframes)
         self.kept[task.name] = {"session": session, "episodes": list(episodes)}
@@ -133,10 +137,18 @@ class FSAILStream:
         memory_per_task: declared replay memory (0: none).
         access: ``"continual"`` (the FSAIL rule) or ``"joint"`` (oracle reference).
         root: demo cache (default ``$TOPIC_RL_CACHE``).
+        wordings: what a task's samples are worded with: ``"instruction"`` (its instruction)
+            or ``"paraphrases"`` (each sample one of its instruction and suite paraphrases,
+            never its ``eval_paraphrases``), in its session, its replay memory and the joint
+            reference alike.
     """
 
     def __init__(self, suite: Suite, shots: int, *, seed: int = 0, horizon: int | ActionTargets = 8,
-                 memory_per_task: int = 0, access: str = "continual", root=None):
+                 memory_per_task: int = 0, access: str = "continual", root=None,
+                 wordings: str = "instruction"):
+        if wordings not in WORDINGS:
+            raise ValueError(f"wordings must be one of {WORDINGS}, got {wordings!r}")
+        self.wordings = wordings
         if suite.shots and shots not in suite.shots:
             raise ValueError(f"{suite.path}: shots={shots} is not one of the suite's {suite.shots}")
         if access not in ("continual", "joint"):
@@ -146,8 +158,12 @@ class FSAILStream:
         self.suite, self.shots, self.seed, self.access, self.root = suite, shots, seed, access, root
         self.buffers = SessionReplayBuffers(horizon=horizon, action_dim=suite.action_dim, seed=seed)
         self.memory = (ReplayMemory(memory_per_task, horizon=horizon, action_dim=suite.action_dim,
-                                    seed=seed) if memory_per_task else None)
+                                    seed=seed, wordings=self.wording_ids) if memory_per_task else None)
         self.current: int | None = None
+
+    def wording_ids(self, task: TaskSpec) -> int | tuple[int, ...]:
+        """The instruction index(es) ``task``'s samples are worded with (``wordings``)."""
+        return task.instruction_id if self.wordings == "instruction" else (task.instruction_id, *task.paraphrase_ids)
 
     @property
     def num_sessions(self) -> int:
@@ -169,7 +185,7 @@ class FSAILStream:
             self._close(s)
         tasks = session_tasks(self.suite, index)
         demos = session_demos(self.suite, index, self.shots, seed=self.seed, root=self.root)
-        part = self.buffers.add_session(index, demos, {t.name: t.instruction_id for t in tasks},
+        part = self.buffers.add_session(index, demos, {t.name: self.wording_ids(t) for t in tasks},
                                         generator=_generator(self.seed, index),
                                         keyframe_rules={t.name: t.keyframes for t in tasks})
         self.current = index
@@ -194,7 +210,7 @@ class FSAILStream:
             if session not in self.buffers.sessions:
                 self.buffers.add_session(
                     session, session_demos(self.suite, session, self.shots, seed=self.seed, root=self.root),
-                    {t.name: t.instruction_id for t in tasks}, generator=_generator(self.seed, session),
+                    {t.name: self.wording_ids(t) for t in tasks}, generator=_generator(self.seed, session),
                     keyframe_rules={t.name: t.keyframes for t in tasks})
             return
         if self.memory is not None and any(t.name not in self.memory.kept for t in tasks):

@@ -9,7 +9,7 @@ suite: mini              # envs/<suite>.yaml, or a path
 shots: 1                 # demos per incremental task
 seed: 0                  # training seed: shots drawn, batches, initialisation
 base_tasks: null         # keep only the first k base tasks (the base-task ablation); null: all
-wordings: instruction    # what samples are worded with: instruction | paraphrases (each sample one of the suite's instruction and paraphrases; never eval_paraphrases)
+wordings: paraphrases    # what samples are worded with: paraphrases (each sample one of the suite's instruction and paraphrases; never eval_paraphrases) | instruction (BENCHMARKS.md, "Task lookup")
 out_root: outputs/fsail/${suite}
 shot_seed_episodes: 0    # >0: after each incremental session, also roll out from the new tasks' own shot seeds (diagnostic)
 policy:

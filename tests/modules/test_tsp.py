@@ -171,24 +171,32 @@ def test_lookup_tells_tasks_of_one_layout_apart_by_their_scenes(tiny_suite, demo
 
 
 @pytest.mark.slow
-def test_every_fsail15_task_is_found_from_wordings_it_never_registered(encoder):
-    """tools/bench_lookup.py's test: each task's held-out eval_paraphrases, with its real
-    observation layout (the scene keys of PushCube/PullCube need their demos: the bench)."""
+def test_every_fsail15_task_is_found_from_wordings_it_never_registered(encoder, tmp_path):
+    """tools/bench_lookup.py's test: each task's held-out eval_paraphrases, from a real reset of
+    its env; PushCube and PullCube (one layout) also get scene keys from 5 fresh demos each."""
+    from dataclasses import replace
+
+    from topic_rl.data.generate import demo_entry, generate_suite
+    from topic_rl.data.store import load_demos
     from topic_rl.envs import make_env
     from topic_rl.modules.tsp import observation_signature
 
     suite = load_suite("envs/fsail15.yaml")
+    pair = {n: replace(suite.task(n), num_demos=5, demo_seed_budget=20) for n in ("PushCube", "PullCube")}
+    generate_suite(replace(suite, tasks=tuple(pair.values())), tmp_path, workers=2)
     lookup = InstructionTaskLookup(suite.instructions, encoder)
-    layouts = {}
+    starts = {}
     for slot, task in enumerate(suite.tasks):
         env = make_env(task, suite)
         try:
-            layouts[task.name] = observation_signature(env.reset()["observation"])
+            starts[task.name] = [env.reset(TensorDict({"episode_seed": torch.tensor(s)}, []))["observation"].clone()
+                                 for s in list(task.eval_seeds)[:4]]
         finally:
             env.close()
-        lookup.register(slot, [task.instruction_id, *task.paraphrase_ids], layouts[task.name])
+        lookup.register(slot, [task.instruction_id, *task.paraphrase_ids], observation_signature(starts[task.name][0]))
+        if task.name in pair:
+            demos = load_demos(demo_entry(pair[task.name], tmp_path))
+            lookup.register_scene(slot, demos["observation"], demos["episode"])
     for slot, task in enumerate(suite.tasks):
-        if task.name in ("PushCube", "PullCube"):  # one layout: told apart by scene keys (the test above)
-            continue
-        found = lookup.lookup(list(task.eval_paraphrase_ids), layouts[task.name])
-        assert found == [slot] * len(found), (task.name, found)
+        for pid, obs in zip(task.eval_paraphrase_ids, starts[task.name]):
+            assert int(lookup.resolve(torch.tensor(pid), observation=obs)[0]) == slot, (task.name, suite.instructions[pid])

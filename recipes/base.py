@@ -50,7 +50,7 @@ def main(cfg: DictConfig) -> None:
     library_logs_to(out / "library.log")  # ManiSkill's per-env warnings: not the user's to act on
     suite = make_suite(cfg.suite)
     buffers = build_session_buffers(suite, shots=max(suite.shots), horizon=make_targets(cfg),
-                                    seed=cfg.seed)
+                                    seed=cfg.seed, wordings=cfg.get("wordings", "instruction"))
     base = buffers.partition(0)
     policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
     logger = make_logger(cfg, out, f"base-{suite.name}-seed{cfg.seed}")

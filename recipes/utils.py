@@ -97,8 +97,10 @@ def base_fingerprint(cfg, suite) -> dict:
     (beside the BC settings, which the trainer checks itself)."""
     from omegaconf import OmegaConf
 
-    return {"suite": suite.name, "seed": cfg.seed,
-            "policy": OmegaConf.to_container(cfg.policy, resolve=True)}
+    out = {"suite": suite.name, "seed": cfg.seed, "policy": OmegaConf.to_container(cfg.policy, resolve=True)}
+    if cfg.get("wordings", "instruction") != "instruction":  # absent by default: older runs resume
+        out["wordings"] = cfg.wordings
+    return out
 
 
 def load_base_run(run: Path):
@@ -126,10 +128,11 @@ def load_base_run(run: Path):
         state = None
     if isinstance(state, dict) and state.get("fingerprint"):
         cfg.seed, cfg.policy = state["fingerprint"]["seed"], state["fingerprint"]["policy"]
+        cfg.wordings = state["fingerprint"].get("wordings", "instruction")
         cfg.train = {**OmegaConf.to_container(cfg.train), **state["config"]}
     suite = make_suite(cfg.suite)
-    base = build_session_buffers(suite, shots=max(suite.shots), horizon=make_targets(cfg),
-                                 seed=cfg.seed).partition(0)
+    base = build_session_buffers(suite, shots=max(suite.shots), horizon=make_targets(cfg), seed=cfg.seed,
+                                 wordings=cfg.get("wordings", "instruction")).partition(0)
     policy = make_base_policy(cfg, suite, base, FrozenTextEncoder())
     trainer = BCTrainer(policy, bc_config(cfg.train), checkpoint=ckpt,
                         fingerprint=base_fingerprint(cfg, suite))

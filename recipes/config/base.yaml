@@ -3,6 +3,7 @@
 #   python recipes/base.py suite=fsail15 train.steps=20000 hydra.run.dir=outputs/base/fsail15/s20000
 suite: mini              # envs/<suite>.yaml
 seed: 0
+wordings: paraphrases     # training samples worded by: paraphrases (the suite's instruction and paraphrases) | instruction (as recipes/fsail.py)
 train_seed_episodes: 10   # also roll out from this many training-demo initial states (0: skip)
 policy:
   width: 128

@@ -338,9 +338,22 @@ def session_demos(suite, session: int, shots: int, *, seed: int = 0, root=None
     return out
 
 
+WORDINGS = ("instruction", "paraphrases")
+
+
+def wording_ids(task, wordings: str = "instruction") -> int | tuple[int, ...]:
+    """The instruction index(es) a task's samples are worded with: its instruction, or
+    (``"paraphrases"``) its instruction and its suite paraphrases, never its held-out
+    ``eval_paraphrases``."""
+    if wordings not in WORDINGS:
+        raise ValueError(f"wordings must be one of {WORDINGS}, got {wordings!r}")
+    return task.instruction_id if wordings == "instruction" else (task.instruction_id, *task.paraphrase_ids)
+
+
 def build_session_buffers(suite, shots: int, *, horizon: int | ActionTargets = 8, seed: int = 0,
-                          root=None) -> SessionReplayBuffers:
-    """Every session's partition at once (session 0 = base tasks, t = incremental task t).
+                          root=None, wordings: str = "instruction") -> SessionReplayBuffers:
+    """Every session's partition at once (session 0 = base tasks, t = incremental task t),
+    each task's samples worded as :func:`wording_ids` says.
 
     For the FSAIL protocol itself use :class:`topic_rl.fsail.FSAILStream`, which builds one
     session at a time and locks the earlier ones.
@@ -349,6 +362,6 @@ def build_session_buffers(suite, shots: int, *, horizon: int | ActionTargets = 8
     for s in range(len(suite.incremental_tasks) + 1):
         tasks = session_tasks(suite, s)
         buffers.add_session(s, session_demos(suite, s, shots, seed=seed, root=root),
-                            {t.name: t.instruction_id for t in tasks},
+                            {t.name: wording_ids(t, wordings) for t in tasks},
                             keyframe_rules={t.name: t.keyframes for t in tasks})
     return buffers

@@ -40,15 +40,13 @@ from topic_rl.data.buffers import (
     select_episodes,
     session_demos,
     session_tasks,
+    wording_ids,
 )
 from topic_rl.envs.suite import Suite, TaskSpec
 
 
 def _generator(seed: int, session: int, salt: int = 0) -> torch.Generator:
     return torch.Generator().manual_seed(int(seed) * 1_000_003 + int(session) * 101 + salt)
-
-
-WORDINGS = ("instruction", "paraphrases")
 
 
 class MemoryBoundError(ValueError):
@@ -146,8 +144,7 @@ class FSAILStream:
     def __init__(self, suite: Suite, shots: int, *, seed: int = 0, horizon: int | ActionTargets = 8,
                  memory_per_task: int = 0, access: str = "continual", root=None,
                  wordings: str = "instruction"):
-        if wordings not in WORDINGS:
-            raise ValueError(f"wordings must be one of {WORDINGS}, got {wordings!r}")
+        wording_ids(suite.tasks[0], wordings)  # a bad value fails here
         self.wordings = wordings
         if suite.shots and shots not in suite.shots:
             raise ValueError(f"{suite.path}: shots={shots} is not one of the suite's {suite.shots}")
@@ -163,7 +160,7 @@ class FSAILStream:
 
     def wording_ids(self, task: TaskSpec) -> int | tuple[int, ...]:
         """The instruction index(es) ``task``'s samples are worded with (``wordings``)."""
-        return task.instruction_id if self.wordings == "instruction" else (task.instruction_id, *task.paraphrase_ids)
+        return wording_ids(task, self.wordings)
 
     @property
     def num_sessions(self) -> int:

@@ -32,6 +32,7 @@ import torch
 from tensordict import LazyStackedTensorDict, TensorDictBase
 
 from topic_rl.data.buffers import (
+    WORDINGS,
     ActionTargets,
     PartitionLockedError,
     SessionPartition,
@@ -144,7 +145,8 @@ class FSAILStream:
     def __init__(self, suite: Suite, shots: int, *, seed: int = 0, horizon: int | ActionTargets = 8,
                  memory_per_task: int = 0, access: str = "continual", root=None,
                  wordings: str = "instruction"):
-        wording_ids(suite.tasks[0], wordings)  # a bad value fails here
+        if wordings not in WORDINGS:
+            raise ValueError(f"wordings must be one of {WORDINGS}, got {wordings!r}")
         self.wordings = wordings
         if suite.shots and shots not in suite.shots:
             raise ValueError(f"{suite.path}: shots={shots} is not one of the suite's {suite.shots}")

@@ -192,7 +192,7 @@ class _Lookup(nn.Module):
         return torch.stack(out, -1)
 
     def scores(self, instruction: torch.Tensor, signature: tuple[str, ...] | None = None,
-               features: torch.Tensor | None = None, scene_weight: float = 0.0
+               observation: TensorDictBase | None = None, scene_weight: float = 0.0
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Per task: the best cosine of the instruction to its keys ``[*B, T]``, minus
         ``scene_weight`` x the scene distance among tasks of the observation's layout
@@ -208,8 +208,8 @@ class _Lookup(nn.Module):
             if match.any():  # an observation layout no task was trained on: the instruction alone
                 best = best.masked_fill(~match, float("-inf"))
                 same = match.nonzero().flatten()
-                if len(same) > 1 and features is not None and scene_weight:
-                    dist = self.scene_distance(features, [ids[i] for i in same.tolist()])
+                if len(same) > 1 and observation is not None and scene_weight:  # only then: every policy query asks
+                    dist = self.scene_distance(observation_features(observation), [ids[i] for i in same.tolist()])
                     if dist is not None:
                         best[..., same] = best[..., same] - scene_weight * dist
         return best, tasks
@@ -302,9 +302,8 @@ class InstructionTaskLookup(TensorDictModuleBase):
         ``observation`` (if given) supplies the signature and the scene."""
         if observation is not None and signature is None:
             signature = observation_signature(observation)
-        features = None if observation is None else observation_features(observation)
         best, tasks = self.module.scores(instruction, None if signature is None else tuple(sorted(signature)),
-                                         features, self.scene_weight)
+                                         observation, self.scene_weight)
         top = best.topk(min(2, best.shape[-1]), dim=-1)
         picked = tasks[top.indices[..., 0]]
         gap = top.values[..., 0] - top.values[..., 1] if best.shape[-1] > 1 else torch.full_like(

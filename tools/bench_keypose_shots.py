@@ -55,6 +55,8 @@ def main(argv=None) -> int:
                         help="pass over candidates this close to the current tcp pose")
     parser.add_argument("--no-min-move", dest="min_move", action="store_const", const=None,
                         help="never pass over a candidate")
+    parser.add_argument("--object-shift", type=float, default=0.0,
+                        help="each object's own random shift in training (metres; BCConfig.object_shift)")
     parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
     parser.add_argument("--base-policy", default=None,
                         help="a base session's policy.pt (its recipe's default policy settings): start there")
@@ -104,7 +106,8 @@ def main(argv=None) -> int:
         fit_normalization(policy, part, encoder, actions=True)
     t0 = time.time()
     BCTrainer(policy, BCConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                               warmup_steps=args.warmup, progress=False)).fit(part)
+                               warmup_steps=args.warmup, object_shift=args.object_shift,
+                               progress=False)).fit(part)
     train_s = time.time() - t0
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2, backend="serial",
                                             steps_per_chunk=1, temporal_ensemble=False, action="keypose",
@@ -112,7 +115,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "samples": args.samples, "steps": args.steps,
-           "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "lr": args.lr,
+           "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "lr": args.lr, "object_shift": args.object_shift,
            "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")

@@ -22,6 +22,25 @@ def test_check_env_specs(env_id, obs_mode, control_mode):
     env.close()
 
 
+def test_lean_step_matches_torchrl_checked_step():
+    """The step path that skips TorchRL's done completion gives what the checked path gives."""
+    rollouts = []
+    for checks in (False, True):
+        env = ManiSkillEnv("PickCube-v1", obs_mode="state", control_mode="pd_ee_delta_pose",
+                           max_episode_steps=6)
+        env.run_type_checks = checks
+        env.set_seed(3)
+        torch.manual_seed(0)
+        rollouts.append(env.rollout(14, break_when_any_done=False))  # two resets inside
+        env.close()
+    lean, checked = rollouts
+    assert set(lean.keys(True, True)) == set(checked.keys(True, True))
+    for key in checked.keys(True, True):
+        assert lean[key].shape == checked[key].shape and lean[key].dtype == checked[key].dtype, key
+        assert torch.equal(lean[key], checked[key]), key
+    assert lean["next", "done"].sum() == 2 and lean["next", "reward"].shape == (14, 1)
+
+
 def test_time_limit_truncates():
     env = ManiSkillEnv("PushCube-v1", obs_mode="state", control_mode="pd_joint_pos", max_episode_steps=7)
     td = env.rollout(20, break_when_any_done=True)

@@ -181,7 +181,11 @@ class ManiSkillEnv(EnvBase):
             dtype=torch.float32,
             device=device,
         )
-        flag = Categorical(2, shape=batch_size + (1,), dtype=torch.bool, device=device)
+        # rand_action's bounds, read once: a spec lookup costs more than the draw
+        self._action_low = self.action_spec.space.low
+        self._action_range = self.action_spec.space.high - self._action_low
+        self._flag_shape = batch_size + (1,)
+        flag = Categorical(2, shape=self._flag_shape, dtype=torch.bool, device=device)
         self.observation_spec = Composite(
             observation=_obs_spec(obs, batch_size, device),
             instruction=Categorical(num_instructions, shape=batch_size, dtype=torch.int64, device=device),
@@ -208,14 +212,22 @@ class ManiSkillEnv(EnvBase):
         return self._env.unwrapped
 
     def _flags(self, terminated: torch.Tensor, truncated: torch.Tensor, success: torch.Tensor):
-        shape = self.batch_size + (1,)
-        terminated = terminated.reshape(shape)
-        truncated = truncated.reshape(shape)
+        # ManiSkill's flags are [num_envs] bool tensors: on one env that is already the spec's
+        # shape (1,), so no reshape is paid on the step path
+        shape = self._flag_shape
+        if terminated.shape != shape:
+            terminated = terminated.reshape(shape)
+        if truncated.shape != shape:
+            truncated = truncated.reshape(shape)
+        if success.shape != shape:
+            success = success.reshape(shape)
+        if success.dtype is not torch.bool:
+            success = success.to(torch.bool)
         return {
             "terminated": terminated,
             "truncated": truncated,
             "done": terminated | truncated,
-            "success": success.reshape(shape).to(torch.bool),
+            "success": success,
         }
 
     def _pack(self, obs: Any, extra: dict) -> TensorDictBase:
@@ -288,20 +300,33 @@ class ManiSkillEnv(EnvBase):
         return self._pack(obs, self._flags(zeros, zeros, success))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")[..., : self.native_action_dim]
+        action = tensordict.get("action")
+        if action.shape[-1] != self.native_action_dim:  # the suite's wider action space
+            action = action[..., : self.native_action_dim]
         if not self._batched:
             action = action.unsqueeze(0)
         obs, reward, terminated, truncated, info = self._env.step(action)
         out = self._flags(terminated, truncated, info["success"])
-        out["reward"] = reward.reshape(self.batch_size + (1,)).to(torch.float32)
+        if reward.shape != self._flag_shape:
+            reward = reward.reshape(self._flag_shape)
+        out["reward"] = reward if reward.dtype is torch.float32 else reward.to(torch.float32)
         return self._pack(obs, out)
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        # `_step` writes the reward and every done key at their specs' shapes (`_flags`), so
+        # TorchRL's pass that reshapes the reward and completes missing done keys has nothing
+        # to do; with `run_type_checks=True` it runs as usual.
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
 
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform random action within the controller's bounds (cheaper than spec.rand)."""
         if tensordict is None:
             tensordict = TensorDict(batch_size=self.batch_size, device=self.device)
-        low, high = self.action_spec.space.low, self.action_spec.space.high
-        return tensordict.set("action", low + (high - low) * torch.rand(low.shape, device=self.device))
+        low = self._action_low
+        action = low + self._action_range * torch.rand(low.shape, device=self.device)
+        return tensordict.set("action", action)
 
     def _set_seed(self, seed: int | None) -> None:
         # the next reset seeds ManiSkill with it; later unseeded resets continue ManiSkill's

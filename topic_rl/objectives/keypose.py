@@ -23,7 +23,10 @@ Training batches are augmented as PerAct's are: every sample's scene (each pose-
 entry, the tcp's too, and its key-pose targets) is shifted by one random translation of up
 to ``translate`` metres per axis (z a quarter of it), so the head learns to choose frames
 and offsets that do not depend on where things are; relative entries (``tcp_to_obj_pos``)
-and the joint state are left as they are.
+and the joint state are left as they are. With ``object_shift`` > 0 each object then moves
+on its own as well (:func:`shift_objects`): one demo shows one layout of the objects, and
+a phase read from how far the cube lies from the goal is a phase that the next layout
+breaks.
 
 Example:
     >>> loss = KeyPoseLoss(policy)  # doctest: +SKIP
@@ -51,13 +54,14 @@ class KeyPoseLoss(LossModule):
 
     def __init__(self, policy: TensorDictSequential, *, tau: float = 1.0, rot_weight: float = 1.0,
                  near_weight: float = 0.05, world_penalty: float = 0.2, rotating_penalty: float = 0.01,
-                 anchor_weight: float = 0.5, gripper_weight: float = 1.0, translate: float = 0.1):
+                 anchor_weight: float = 0.5, gripper_weight: float = 1.0, translate: float = 0.1,
+                 object_shift: float = 0.0):
         super().__init__()
         self.front, self.head_in_keys, self.head = split_at_head(policy, KeyPoseHead, "KeyPoseLoss")
         self.tau, self.rot_weight = tau, rot_weight
         self.near_weight, self.world_penalty = near_weight, world_penalty
         self.rotating_penalty = rotating_penalty
-        self.translate = translate
+        self.translate, self.object_shift = translate, object_shift
         self.anchor_weight, self.gripper_weight = anchor_weight, gripper_weight
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -67,6 +71,8 @@ class KeyPoseLoss(LossModule):
         tensordict = tensordict.clone(False)
         if self.translate > 0 and self.training:
             translate_scene(tensordict, self.translate)
+        if self.object_shift > 0 and self.training:
+            shift_objects(tensordict, self.object_shift)
         td = self.front(tensordict)
         dist = self.head.distribution(*(td.get(k) for k in self.head_in_keys))
         target = td.get(ACTION_KEY).float()  # [*B, K, 8]
@@ -131,3 +137,77 @@ def translate_scene(td: TensorDictBase, scale: float, generator: torch.Generator
     td.set("observation", obs)
     target = td.get(ACTION_KEY)
     td.set(ACTION_KEY, torch.cat([target[..., :3] + shift.unsqueeze(-2), target[..., 3:]], -1))
+
+
+def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
+                  generator: torch.Generator | None = None) -> None:
+    """Move each sample's objects apart from each other: every group of frame entries (entries
+    within ``radius`` of each other are one group, e.g. a goal and the receptacle it is
+    defined on) gets its own random shift on the table (x, y up to ``scale`` metres), and each
+    key-pose target moves with the group of its nearest entry, so (observation, next key pose)
+    stays a pair a demo could hold. A group stays where it is when it is near the tcp (held,
+    or about to be grasped) or near a target that is not its own (a cube that the held cube
+    is released onto). ``<a>_to_<b>_pos`` entries are recomputed from the moved positions;
+    entries are replaced, not written into.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": {"extra": {
+        ...     "tcp_pose": torch.tensor([[0.0, 0, 0.2, 1, 0, 0, 0]]),
+        ...     "obj_pose": torch.tensor([[0.1, 0, 0.02, 1, 0, 0, 0]]),
+        ...     "goal_pos": torch.tensor([[-0.1, 0.1, 0.02]])}},
+        ...     "action_chunk": torch.tensor([[[0.1, 0, 0.05, 1, 0, 0, 0, 1]]])}, [1])
+        >>> shift_objects(td, 0.05)
+        >>> moved = td["observation", "extra", "obj_pose"][0, :3] - torch.tensor([0.1, 0, 0.02])
+        >>> torch.allclose(td["action_chunk"][0, 0, :3] - torch.tensor([0.1, 0, 0.05]), moved)
+        True
+    """
+    from topic_rl.modules.tokenizers import TCP_KEY
+
+    obs = td.get("observation")
+    batch = obs.batch_size
+    keys = []
+    for key in obs.keys(include_nested=True, leaves_only=True):
+        key = (key,) if isinstance(key, str) else tuple(key)
+        if key != TCP_KEY and is_frame_entry(key, obs.get(key).reshape(*batch, -1).shape[-1]):
+            keys.append(key)
+    if not keys or TCP_KEY not in obs.keys(include_nested=True):
+        return
+    pos = torch.stack([obs.get(k)[..., :3] for k in keys], -2)  # [*B, E, 3]
+    tcp = obs.get(TCP_KEY)[..., :3]
+    target = td.get(ACTION_KEY)  # [*B, K, 8]
+    # groups: entries within `radius` of each other move together (closure by repeated spread)
+    near = (pos[..., :, None, :] - pos[..., None, :, :]).norm(dim=-1) < radius  # [*B, E, E]
+    group = near.float()
+    for _ in range(len(keys)):
+        group = ((group @ near.float()) > 0).float()
+    group = group.bool()
+    shift = (torch.rand(*batch, len(keys), 3, generator=generator) * 2 - 1) * scale
+    shift[..., 2] = 0
+    # a group's shift is its first member's (one shift per group)
+    first = group.float().argmax(-1)  # [*B, E]: lowest index in each entry's group
+    shift = torch.gather(shift, -2, first[..., None].expand(*first.shape, 3))
+    to_target = (target[..., :, None, :3] - pos[..., None, :, :]).norm(dim=-1)  # [*B, K, E]
+    anchor = to_target.argmin(-1)  # [*B, K]
+    anchored = torch.gather(group, -2, anchor[..., None].expand(*anchor.shape, len(keys)))  # [*B, K, E]
+    blocked = ((to_target < radius) & ~anchored).any(-2)
+    held = ((pos - tcp[..., None, :]).norm(dim=-1) < radius)
+    stays = torch.einsum("...ij,...j->...i", group.float(), (held | blocked).float()) > 0
+    shift = shift * (~stays)[..., None].to(shift.dtype)
+    obs = obs.clone(False)
+    moved = {}
+    for i, key in enumerate(keys):
+        value = obs.get(key)
+        moved[key[-1].rsplit("_", 1)[0]] = pos[..., i, :] + shift[..., i, :]
+        obs.set(key, torch.cat([value[..., :3] + shift[..., i, :].to(value.dtype), value[..., 3:]], -1))
+    moved["tcp"] = tcp
+    for key in list(obs.keys(include_nested=True, leaves_only=True)):
+        key = (key,) if isinstance(key, str) else tuple(key)
+        name = key[-1]
+        if key[0] == "extra" and name.endswith("_pos") and "_to_" in name:
+            a, b = name[: -len("_pos")].split("_to_", 1)
+            if a in moved and b in moved:
+                obs.set(key, (moved[b] - moved[a]).to(obs.get(key).dtype))
+    td.set("observation", obs)
+    target_shift = torch.gather(shift, -2, anchor[..., None].expand(*anchor.shape, 3))  # [*B, K, 3]
+    td.set(ACTION_KEY, torch.cat([target[..., :3] + target_shift.to(target.dtype), target[..., 3:]], -1))

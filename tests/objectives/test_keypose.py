@@ -1,0 +1,77 @@
+import torch
+from tensordict import TensorDict
+
+from topic_rl.objectives.keypose import shift_objects
+
+
+def _stack_scene(tcp, cube_a, cube_b, target):
+    """One StackCube-like sample: positions (3,) each, the next key pose's position."""
+    quat = torch.tensor([1.0, 0, 0, 0])
+    extra = {
+        "tcp_pose": torch.cat([tcp, quat]),
+        "cubeA_pose": torch.cat([cube_a, quat]),
+        "cubeB_pose": torch.cat([cube_b, quat]),
+        "tcp_to_cubeA_pos": cube_a - tcp,
+        "tcp_to_cubeB_pos": cube_b - tcp,
+        "cubeA_to_cubeB_pos": cube_b - cube_a,
+    }
+    chunk = torch.cat([target, quat, torch.ones(1)])[None]
+    return TensorDict({"observation": {"extra": extra}, "action_chunk": chunk}, [])
+
+
+def _pos(td, name):
+    return td["observation", "extra", name][..., :3]
+
+
+def test_objects_move_apart_and_targets_follow_their_object():
+    t = torch.tensor
+    scenes = torch.stack([
+        # start: nothing near the tcp, next key pose above cube A -> both cubes move, the target with A
+        _stack_scene(t([0.0, 0, 0.3]), t([0.1, 0.1, 0.02]), t([-0.1, -0.1, 0.02]), t([0.1, 0.1, 0.08])),
+        # cube A in the hand, next key pose above cube B -> A stays with the tcp, B moves, target with B
+        _stack_scene(t([0.0, 0, 0.2]), t([0.0, 0, 0.19]), t([-0.1, -0.1, 0.02]), t([-0.1, -0.1, 0.07])),
+        # A held right above B, release there: the target lies by B but is anchored on A -> B stays
+        _stack_scene(t([0.0, 0, 0.07]), t([0.0, 0, 0.06]), t([0.0, 0, 0.02]), t([0.0, 0, 0.07])),
+    ])
+    before = scenes.clone()
+    shift_objects(scenes, 0.05, generator=torch.Generator().manual_seed(0))
+    moved_a = _pos(scenes, "cubeA_pose") - _pos(before, "cubeA_pose")
+    moved_b = _pos(scenes, "cubeB_pose") - _pos(before, "cubeB_pose")
+    moved_target = scenes["action_chunk"][:, 0, :3] - before["action_chunk"][:, 0, :3]
+    assert torch.equal(_pos(scenes, "tcp_pose"), _pos(before, "tcp_pose"))
+    assert (moved_a[..., 2] == 0).all() and (moved_b[..., 2] == 0).all()  # on the table
+    # sample 0: each cube its own shift, the target A's
+    assert moved_a[0].abs().sum() > 0 and moved_b[0].abs().sum() > 0
+    assert not torch.allclose(moved_a[0], moved_b[0])
+    assert torch.allclose(moved_target[0], moved_a[0])
+    # sample 1: the held cube stays, B and the target move together
+    assert torch.equal(moved_a[1], torch.zeros(3)) and moved_b[1].abs().sum() > 0
+    assert torch.allclose(moved_target[1], moved_b[1])
+    # sample 2: nothing may move
+    assert torch.equal(moved_a[2], torch.zeros(3)) and torch.equal(moved_b[2], torch.zeros(3))
+    assert torch.equal(moved_target[2], torch.zeros(3))
+    # relative entries agree with the moved positions
+    extra = scenes["observation", "extra"]
+    assert torch.allclose(extra["tcp_to_cubeA_pos"], _pos(scenes, "cubeA_pose") - _pos(scenes, "tcp_pose"))
+    assert torch.allclose(extra["cubeA_to_cubeB_pos"], _pos(scenes, "cubeB_pose") - _pos(scenes, "cubeA_pose"))
+    # rotations and the gripper are untouched
+    assert torch.equal(extra["cubeA_pose"][..., 3:], before["observation", "extra", "cubeA_pose"][..., 3:])
+    assert torch.equal(scenes["action_chunk"][..., 3:], before["action_chunk"][..., 3:])
+
+
+def test_entries_near_each_other_move_as_one():
+    """A goal defined on a receptacle keeps its place on it (PlugCharger's goal_pose)."""
+    quat = torch.tensor([1.0, 0, 0, 0])
+    extra = {
+        "tcp_pose": torch.cat([torch.tensor([0.0, 0, 0.3]), quat]).expand(8, 7),
+        "receptacle_pose": torch.cat([torch.tensor([0.2, 0, 0.1]), quat]).expand(8, 7),
+        "goal_pose": torch.cat([torch.tensor([0.17, 0, 0.1]), quat]).expand(8, 7),
+        "charger_pose": torch.cat([torch.tensor([-0.1, 0.1, 0.02]), quat]).expand(8, 7),
+    }
+    chunk = torch.cat([torch.tensor([-0.1, 0.1, 0.05]), quat, torch.ones(1)]).expand(8, 1, 8)
+    td = TensorDict({"observation": {"extra": extra}, "action_chunk": chunk}, [8])
+    shift_objects(td, 0.05, generator=torch.Generator().manual_seed(1))
+    e = td["observation", "extra"]
+    gap = e["goal_pose"][:, :3] - e["receptacle_pose"][:, :3]
+    assert torch.allclose(gap, torch.tensor([-0.03, 0, 0]).expand(8, 3), atol=1e-6)
+    assert (e["receptacle_pose"][:, :2] != torch.tensor([0.2, 0])).any()

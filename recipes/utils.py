@@ -27,6 +27,9 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
 
     if not suite.action_dim:
         raise ValueError(f"{suite.path}: the recipes need the suite's shared `action_dim`")
+    if "state_value_mixing" in cfg.policy:  # an option removed after it measured no gain
+        raise ValueError("policy.state_value_mixing was removed on 2026-12-17 (measured no gain: "
+                         "docs/experiments/2026-12-16-dense-chunks.md); drop it from the command")
     action = cfg.policy.get("action", "dense")
     if action == "dense" and cfg.policy.get("head", "mlp") == "diffusion" and not bc_config(cfg.train).action_norm:
         warnings.warn("policy.head=diffusion with train.action_norm=false: the diffusion head then "
@@ -41,7 +44,6 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        diffusion_steps=cfg.policy.get("diffusion_steps", 100),
                        diffusion_sample_steps=cfg.policy.get("diffusion_sample_steps", 10),
                        dropout=cfg.policy.get("dropout", 0.0),
-                       state_value_mixing=cfg.policy.get("state_value_mixing", "add"),
                        positions=cfg.policy.get("positions", "world"),
                        action=action, keypose_prototypes=cfg.policy.get("keypose_prototypes", 64),
                        keypose_anchors=cfg.policy.get("keypose_anchors", True),

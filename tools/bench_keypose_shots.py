@@ -60,6 +60,8 @@ def main(argv=None) -> int:
     parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
     parser.add_argument("--base-policy", default=None,
                         help="a base session's policy.pt (its recipe's default policy settings): start there")
+    parser.add_argument("--save-policy", default=None,
+                        help="write the trained policy's state_dict here (to trace its episodes)")
     args = parser.parse_args(argv)
 
     from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization
@@ -109,6 +111,9 @@ def main(argv=None) -> int:
                                warmup_steps=args.warmup, object_shift=args.object_shift,
                                progress=False)).fit(part)
     train_s = time.time() - t0
+    if args.save_policy:
+        Path(args.save_policy).parent.mkdir(parents=True, exist_ok=True)
+        torch.save(policy.state_dict(), args.save_policy)
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2, backend="serial",
                                             steps_per_chunk=1, temporal_ensemble=False, action="keypose",
                                             progress=False))

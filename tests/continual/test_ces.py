@@ -68,22 +68,6 @@ def test_normalized_merge_is_a_weighted_average():
     assert torch.allclose(raw["weight"], torch.full((2,), 1.2))  # the paper's formula scales up
 
 
-def test_nearest_weights_mix_the_most_similar_nodes():
-    graph = TaskRelationGraph(temperature=0.1)
-    with pytest.raises(ValueError, match="no node"):
-        graph.nearest_weights(torch.ones(3))
-    for i, d in enumerate([torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 0.0])]):
-        graph.add_node(f"t{i}", d, _w(i))
-    probe = torch.tensor([3.0, 1.0, 0.0])  # cosine 0.949 to t0, 0.316 to t1
-    assert torch.allclose(graph.similarity_to(probe), torch.tensor([3.0, 1.0]) / 10 ** 0.5)
-    init, mix = graph.nearest_weights(probe)
-    hand = torch.softmax(torch.tensor([3.0, 1.0]) / 10 ** 0.5 / 0.1, 0)
-    assert torch.allclose(mix, hand) and mix[0] > 0.99  # nearly all from the nearest task
-    key = ("mlp", "weight")
-    assert torch.allclose(init[key], hand[0] * _w(0)[key] + hand[1] * _w(1)[key])
-    _, flat = graph.nearest_weights(probe, temperature=100.0)  # a high temperature: the mean
-    assert torch.allclose(flat, torch.full((2,), 0.5), atol=0.01)
-    with pytest.raises(ValueError, match="temperature must be positive"):
-        graph.nearest_weights(probe, temperature=0.0)
+def test_softmax_relation_needs_a_positive_temperature():
     with pytest.raises(ValueError, match=r"method.options.temperature\) must be positive"):
         TaskRelationGraph("softmax", temperature=0.0)

@@ -156,32 +156,6 @@ def test_topic_task_heads_keep_each_tasks_policy_after_its_session(tiny_suite, d
     assert torch.equal(again.eval_policy()(base_obs.clone())["action_chunk"], after_base)
 
 
-def test_tsp_graph_init_starts_a_new_task_from_its_nearest_nodes(tiny_suite, demo_cache, encoder):
-    strategy = _strategy("tsp", tiny_suite, encoder, stage2_steps=10, task_heads=True, new_task_init="graph")
-    inits, train_task = [], strategy._train_task
-
-    def spy(task, slot, source, cfg, init, *args):
-        inits.append((task.name, init.clone()))
-        return train_task(task, slot, source, cfg, init, *args)
-
-    strategy._train_task = spy
-    for _ in _sessions(strategy, tiny_suite, demo_cache):
-        pass
-    (new_task, init), base_nodes = inits[-1], strategy.graph.names[:2]
-    mix = strategy.init_mix[new_task]
-    assert list(mix) == base_nodes and abs(sum(mix.values()) - 1) < 1e-5
-    hand = sum(mix[n] * strategy.graph.weights[i] for i, n in enumerate(base_nodes))
-    assert all(torch.allclose(init[k], hand[k], atol=1e-5) for k in init.keys(True, True))
-    # not W_base: the base tasks' stage-2 heads differ from it
-    assert any(not torch.equal(init[k], strategy.w_base[k]) for k in init.keys(True, True))
-    assert strategy.extras()["init_mix"] == strategy.init_mix
-    again = _strategy("tsp", tiny_suite, encoder, stage2_steps=10, task_heads=True, new_task_init="graph")
-    again.load_state_dict(strategy.state_dict())
-    assert again.init_mix == strategy.init_mix
-    with pytest.raises(ValueError, match="new_task_init"):
-        _strategy("tsp", tiny_suite, encoder, new_task_init="nearest")
-
-
 def test_topic_weight_scope_head_and_last_block_trains_and_merges_the_block(tiny_suite, demo_cache, encoder):
     from tensordict import TensorDict
 

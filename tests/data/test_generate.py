@@ -27,6 +27,13 @@ def test_generation_end_to_end(demo_cache, tiny_suite):
         assert td["episode"].unique().tolist() == [0, 1]
 
 
+def test_library_messages_go_to_the_cache_log(demo_cache):
+    # ManiSkill warns at every env start of a worker (PushCube's goal_region has no initial
+    # pose); those records land in the cache's library log, not on the terminal
+    log = gen.library_log_path(demo_cache).read_text()
+    assert "No initial pose set for actor builder of goal_region" in log
+
+
 def test_cached_generation_is_reused(demo_cache, tiny_suite):
     report = generate_task(tiny_suite.task("PushCube"), demo_cache)
     assert report.cached and report.kept == 2

@@ -1,6 +1,5 @@
 import pytest
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
@@ -349,60 +348,3 @@ def test_dropout_draws_only_in_training_and_keeps_the_initial_weights(encoder):
     dropped.eval()
     with torch.no_grad():
         assert torch.equal(dropped(batch.clone())["action_chunk"], plain.eval()(batch.clone())["action_chunk"])
-
-
-def _difference_fit(encoder, value_mixing: str) -> tuple[float, float]:
-    """Fit a linear read-out of the mean token to ``a - b`` (two entries of the same width):
-    returns the MSE before and after training."""
-    torch.manual_seed(0)
-    tok = StateDictTokenizer(16, max_entry_dim=3, value_mixing=value_mixing)
-    tok.register_names([("extra", "goal_pos"), ("extra", "tcp_pos")], encoder)
-    readout = torch.nn.Linear(16, 3)
-    opt = torch.optim.Adam([*tok.parameters(), *readout.parameters()], lr=1e-2)
-
-    def mse(n=256):
-        a, b = torch.randn(n, 3), torch.randn(n, 3)
-        obs = TensorDict({"extra": {"goal_pos": a, "tcp_pos": b}}, batch_size=[n])
-        return F.mse_loss(readout(tok(obs)[0].mean(-2)), a - b)
-
-    first = mse().item()
-    for _ in range(400):
-        opt.zero_grad()
-        mse().backward()
-        opt.step()
-    with torch.no_grad():
-        return first, mse(2048).item()
-
-
-def test_film_value_mixing_separates_entries_that_a_shared_projection_sums(encoder):
-    _, added = _difference_fit(encoder, "add")
-    _, film = _difference_fit(encoder, "film")
-    assert added > 1.5  # a shared projection sums the two: the difference is out of reach (var 2)
-    assert film < 0.1 * added
-    torch.manual_seed(0)
-    plain = StateDictTokenizer(16, max_entry_dim=3)
-    torch.manual_seed(0)
-    gated = StateDictTokenizer(16, max_entry_dim=3, value_mixing="film")
-    for t in (plain, gated):
-        t.register_names([("extra", "goal_pos")], encoder)
-    obs = TensorDict({"extra": {"goal_pos": torch.randn(4, 3)}}, batch_size=[4])
-    assert torch.equal(plain(obs)[0], gated(obs)[0])  # the same tokens until the scale learns
-    with pytest.raises(ValueError, match="value_mixing must be one of"):
-        StateDictTokenizer(16, value_mixing="concat")
-
-
-def test_film_value_mixing_leaves_the_policy_initial_weights_and_outputs_alone(encoder):
-    torch.manual_seed(0)
-    plain = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2, heads=4)
-    torch.manual_seed(0)
-    gated = make_policy(INSTRUCTIONS, encoder, ENTRIES, action_dim=7, horizon=8, width=32, depth=2,
-                        heads=4, state_value_mixing="film")
-    shared = dict(plain.named_parameters())
-    extra = {name for name, _ in gated.named_parameters()} - set(shared)
-    assert extra and all("name_scale" in name for name in extra)
-    for name, value in gated.named_parameters():
-        if name in shared:
-            assert torch.equal(value, shared[name]), name
-    batch = _batch(1)
-    with torch.no_grad():
-        assert torch.equal(plain.eval()(batch.clone())["action_chunk"], gated.eval()(batch.clone())["action_chunk"])

@@ -32,3 +32,14 @@ def test_a_diffusion_head_without_action_normalisation_is_warned_about(demo_cach
     with pytest.warns(UserWarning, match="train.action_norm=true"):
         policy = make_base_policy(cfg, tiny_suite, partition, FrozenTextEncoder())
     assert torch.equal(action_head(policy).action_scale, torch.ones(7))  # left unfitted, as asked
+
+
+def test_a_removed_policy_option_is_refused_by_name(tiny_suite):
+    import pytest
+    from utils import make_cfg_policy
+
+    cfg = OmegaConf.load(Path(__file__).resolve().parents[2] / "recipes" / "config" / "base.yaml")
+    OmegaConf.set_struct(cfg, False)
+    cfg.policy.state_value_mixing = "film"  # what `+policy.state_value_mixing=film` sets
+    with pytest.raises(ValueError, match="policy.state_value_mixing was removed"):
+        make_cfg_policy(cfg, tiny_suite, encoder=None)

@@ -106,24 +106,6 @@ class TaskRelationGraph:
             return torch.zeros(0)
         return self._relation(self.similarity_matrix()[j, :j])
 
-    def similarity_to(self, descriptor: torch.Tensor) -> torch.Tensor:
-        """Cosine similarity of a descriptor not in the graph (a task about to be trained) to
-        every node ``[N]``."""
-        nodes = F.normalize(torch.stack(self.descriptors), dim=-1)
-        return nodes @ F.normalize(descriptor.detach().flatten(), dim=0)
-
-    def nearest_weights(self, descriptor: torch.Tensor, temperature: float | None = None
-                        ) -> tuple[TensorDictBase, torch.Tensor]:
-        """``sum_i softmax(cos_i / T)_i W_i`` over every node, and those mixing weights: the
-        weights of the tasks a descriptor is nearest to (ours: a new task's initial W)."""
-        if not len(self):
-            raise ValueError("the relation graph has no node to take weights from")
-        temperature = self.temperature if temperature is None else temperature
-        if temperature <= 0:
-            raise ValueError(f"temperature must be positive, got {temperature}")
-        mix = torch.softmax(self.similarity_to(descriptor) / temperature, -1)
-        return sum(float(m) * w for m, w in zip(mix, self.weights)), mix
-
     def merged_weights(self, j: int, base: TensorDictBase, lambda1: float = 0.2,
                        lambda2: float = 0.8, normalize: bool = False) -> TensorDictBase:
         """``W_hat_j`` of node ``j`` from every earlier node."""

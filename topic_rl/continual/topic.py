@@ -43,10 +43,6 @@ and a new task's prompts start from the mean of the prompts trained so far (not 
 noise). This base session is TSP's own (``base_signature``), not the one the other methods
 share.
 
-``new_task_init="graph"`` (ours, not the paper's) uses the relation graph before a new task is
-trained rather than after: the task's descriptor, taken with its still untrained prompts,
-picks its initial W as the softmax(cosine / temperature) mix of the graph's nodes' W (the
-weights of the tasks it looks most like), instead of the current shared head.
 """
 
 from __future__ import annotations
@@ -93,8 +89,6 @@ class TSP(Strategy):
         descriptor_samples: samples the node descriptor is averaged over.
         lambda1, lambda2, relation, temperature, ces_normalize: CES settings (``topic`` only).
         task_heads: keep one head per seen task instead of one shared head (module docstring).
-        new_task_init: a new task's W starts from ``"current"`` (the shared head) or
-            ``"graph"`` (its nearest nodes' W, module docstring).
         weight_scope: which parameters are a task's W: ``"head"`` | ``"head+last_block"`` |
             ``"all"`` (module docstring).
         prompt_attention: ``"full"`` | ``"read_only"``: whether the language and observation
@@ -113,7 +107,7 @@ class TSP(Strategy):
                  stage2_steps: int | None = None, descriptor_samples: int = 512,
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
                  temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
-                 weight_scope: str = "head", new_task_init: str = "current",
+                 weight_scope: str = "head",
                  prompt_attention: str = "full", prompt_gate: bool = False, base_prompts: bool = False,
                  lookup_margin: float = 0.0, **kwargs):
         super().__init__(policy, encoder, **kwargs)
@@ -137,10 +131,6 @@ class TSP(Strategy):
         self.task_heads = task_heads
         self.weight_scope = weight_scope
         self.weight_names = policy_weight_names(policy, weight_scope)
-        if new_task_init not in ("current", "graph"):
-            raise ValueError(f"new_task_init must be 'current' or 'graph', got {new_task_init!r}")
-        self.new_task_init = new_task_init
-        self.init_mix: dict[str, dict[str, float]] = {}  # new task -> node -> share of its initial W
         self.slot_weights: list[TensorDict] = []  # per prompt slot: the W the task ended its session with
         self.sessions_done = 0
 
@@ -173,15 +163,6 @@ class TSP(Strategy):
         batch = source.sample(max(self.descriptor_samples, len(source.task_names)))
         out = torch.cat([module(td.clone(False))["features", "prompts"].flatten(-2) for td in batch.tensordicts])
         return out.mean(0)
-
-    def _graph_init(self, task, source) -> TensorDict:
-        """A new task's initial W from the graph: its descriptor under its untrained prompts
-        and the current head, then the nodes' W mixed by softmax(cosine / temperature)."""
-        assign_weights(self.policy, self.current)
-        init, mix = self.graph.nearest_weights(self._descriptor(self._task_policy().eval(), source))
-        self.init_mix[task.name] = {name: round(float(m), 6) for name, m in zip(self.graph.names, mix)}
-        assign_weights(self.policy, self.w_base)
-        return init
 
     def _train_task(self, task, slot, source, cfg, init: TensorDict, train_fusion: bool, session: int) -> None:
         """Train one task's prompts (slot ``slot``) and W (R frozen) from ``init``, then add its
@@ -256,8 +237,7 @@ class TSP(Strategy):
         for task in session.new_tasks:  # stage 3, each new task on its own shots
             view = SessionPartition(session.index, {task.name: part.task_buffer(task.name)}, part.generator)
             slot = self._new_task(task)
-            init = self._graph_init(task, view) if self.new_task_init == "graph" else self.current
-            self._train_task(task, slot, view, self.session_cfg, init, False, session.index)
+            self._train_task(task, slot, view, self.session_cfg, self.current, False, session.index)
         return {}
 
     def end_session(self, session) -> None:
@@ -319,7 +299,7 @@ class TSP(Strategy):
                 "graph": self.graph.state_dict(), "slots": dict(self.slots),
                 "w_base": None if self.w_base is None else self.w_base.to_dict(),
                 "current": None if self.current is None else self.current.to_dict(),
-                "slot_weights": [w.to_dict() for w in self.slot_weights], "init_mix": dict(self.init_mix),
+                "slot_weights": [w.to_dict() for w in self.slot_weights],
                 "sessions_done": self.sessions_done}
 
     def load_state_dict(self, state: dict) -> None:
@@ -332,7 +312,6 @@ class TSP(Strategy):
         self.w_base = None if state["w_base"] is None else TensorDict(state["w_base"], [])
         self.current = None if state["current"] is None else TensorDict(state["current"], [])
         self.slot_weights = [TensorDict(w, []) for w in state["slot_weights"]]
-        self.init_mix = dict(state["init_mix"])
         self.sessions_done = int(state["sessions_done"])
         if self.sessions_done:
             self._freeze_backbone()
@@ -350,14 +329,12 @@ class TSP(Strategy):
             return {}
         out = {"graph_nodes": list(self.graph.names),
                "prompt_similarity": self.graph.similarity_matrix().tolist()}
-        if self.init_mix:
-            out["init_mix"] = dict(self.init_mix)
         return out
 
     def describe(self) -> dict:
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
                "stage2_steps": self.stage2_cfg.steps, "task_heads": self.task_heads,
-               "weight_scope": self.weight_scope, "new_task_init": self.new_task_init}
+               "weight_scope": self.weight_scope}
         if self.prompt_attention != "full" or self.prompt_gate:  # absent by default: older runs resume
             out.update(prompt_attention=self.prompt_attention, prompt_gate=self.prompt_gate)
         if self.base_prompts:

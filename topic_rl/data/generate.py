@@ -394,9 +394,18 @@ def cached_report(entry: Path) -> TaskReport | None:
     return TaskReport(**{**manifest["report"], "cached": True})
 
 
-def _worker(task, root, progress) -> TaskReport:
+def _worker(task, root, progress, library_log: Path) -> TaskReport:
+    from topic_rl.logs import library_logs_to
+
     torch.set_num_threads(1)
+    # each env start logs ManiSkill warnings (no CUDA renderer, actors without initial pose)
+    library_logs_to(library_log)
     return generate_task(task, root, progress)
+
+
+def library_log_path(root: Path | None = None) -> Path:
+    """Where demo generation sends ManiSkill's and the other libraries' log records."""
+    return (root or cache_root()) / "demos" / "library.log"
 
 
 def generate_suite(suite, root: Path | None = None, workers: int = 2, tasks=None) -> list[TaskReport]:
@@ -424,7 +433,8 @@ def generate_suite(suite, root: Path | None = None, workers: int = 2, tasks=None
             bar = tqdm(total=total, desc=f"demos {suite.name}", unit="demo", dynamic_ncols=True,
                        disable=False)
             with ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx) as pool:
-                futures = {pool.submit(_worker, t, root, queue): t for t in pending}
+                futures = {pool.submit(_worker, t, root, queue, library_log_path(root)): t
+                           for t in pending}
                 remaining = set(futures)
                 while remaining:
                     while not queue.empty():
@@ -479,7 +489,7 @@ def main(argv=None) -> int:
         return 2
     print(format_reports(reports))
     print(f"total: {sum(r.kept for r in reports)} demos, {time.time() - t0:.1f} s wall; cache "
-          f"{(args.cache or cache_root()) / 'demos'}")
+          f"{(args.cache or cache_root()) / 'demos'}; library messages in {library_log_path(args.cache)}")
     if args.json:
         print(json.dumps([asdict(r) for r in reports]))
     return 0

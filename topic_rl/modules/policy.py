@@ -58,7 +58,6 @@ def make_policy(
     diffusion_steps: int = 100,
     diffusion_sample_steps: int = 10,
     dropout: float = 0.0,
-    state_value_mixing: str = "add",
     positions: str = "world",
     action: str = "dense",
     keypose_prototypes: int = 64,
@@ -77,9 +76,8 @@ def make_policy(
     ``head="mlp"`` is the deterministic :class:`ChunkActionHead`; ``"diffusion"`` the
     :class:`DiffusionChunkHead` (``diffusion_steps`` noise levels in training,
     ``diffusion_sample_steps`` DDIM steps per query). ``dropout`` is the MVTE's dropout rate
-    (attention and feed-forward, training only). ``state_value_mixing`` is the state
-    tokenizer's ``value_mixing`` (``"add"`` or ``"film"``, :class:`StateDictTokenizer`);
-    ``positions`` its ``positions`` (``"world"``, or ``"tcp"``: the scene seen from the gripper).
+    (attention and feed-forward, training only). ``positions`` is the state tokenizer's
+    ``positions`` (``"world"``, or ``"tcp"``: the scene seen from the gripper).
 
     ``action="keypose"`` makes the head a :class:`~topic_rl.modules.keypose_head.KeyPoseHead`:
     ``action_chunk`` is then the next ``horizon`` key poses ``[*B, K, 8]`` (tcp world pose and
@@ -99,11 +97,11 @@ def make_policy(
                          "images are seen from their cameras: use positions='world'")
     if cameras:
         tokenizer = RGBDTokenizer(width, cameras, image_size, patch_size, max_entry_dim,
-                                  obs_noise=obs_noise, value_mixing=state_value_mixing)
+                                  obs_noise=obs_noise)
         tokenizer.state.register_names(state_entries, encoder)
     else:
         tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise,
-                                       value_mixing=state_value_mixing, positions=positions)
+                                       positions=positions)
         tokenizer.register_names(state_entries, encoder)
         tokenizer.return_name_tokens = action == "keypose"
     mvte_in = [("language", "tokens"), ("language", "mask"), ("obs_tokens", "tokens"),

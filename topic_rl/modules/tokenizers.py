@@ -6,9 +6,6 @@
   get meaningful tokens with no new parameters (register their names first). An entry wider
   than ``max_entry_dim`` (DrawSVG's 81 stroke-vertex numbers) becomes several tokens,
   one per ``max_entry_dim`` numbers, named ``"<entry> part 1"``, ``"<entry> part 2"``, ...
-  With ``value_mixing="film"`` the value projection is also scaled per channel by a
-  projection of the name embedding, so entries of the same width (a goal position and a
-  tcp-to-object vector) need not share one subspace; still no parameter per entry.
   With ``positions="tcp"`` the scene is seen from the gripper: every observed frame's
   position (:func:`tcp_relative`) is taken relative to the tcp's, so what the policy decides
   cannot follow where on the table the scene is (one demo then generalises to new object
@@ -41,7 +38,6 @@ from tensordict import TensorDictBase
 from torch import nn
 
 TEXT_DIM = 384  # all-MiniLM-L6-v2
-VALUE_MIXING = ("add", "film")
 POSITIONS = ("world", "tcp")
 TCP_KEY = ("extra", "tcp_pose")
 ARM_JOINTS = 7  # Panda: agent/qpos holds 7 arm joints, then the 2 fingers
@@ -105,19 +101,13 @@ class StateDictTokenizer(nn.Module):
         text_dim: width of the frozen name embeddings.
         obs_noise: std of Gaussian noise added to the normalised values in training mode
             only (a regulariser against compounding errors in closed loop); 0 disables it.
-        value_mixing: ``"add"``: token = value_proj(value) + name_proj(name); ``"film"``:
-            token = value_proj(value) * (1 + name_scale(name)) + name_proj(name), the scale
-            starting at zero and drawing nothing from torch's RNG (a policy built with it has
-            the same initial weights and outputs as with ``"add"``).
         positions: ``"world"``: values as observed; ``"tcp"``: frame positions relative to
             the tcp (:func:`tcp_relative`), in training, normalisation and inference alike.
     """
 
     def __init__(self, width: int, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
-                 obs_noise: float = 0.0, value_mixing: str = "add", positions: str = "world"):
+                 obs_noise: float = 0.0, positions: str = "world"):
         super().__init__()
-        if value_mixing not in VALUE_MIXING:
-            raise ValueError(f"value_mixing must be one of {VALUE_MIXING}, got {value_mixing!r}")
         if positions not in POSITIONS:
             raise ValueError(f"positions must be one of {POSITIONS}, got {positions!r}")
         self.positions = positions
@@ -125,14 +115,6 @@ class StateDictTokenizer(nn.Module):
         self.obs_noise = obs_noise
         self.value_proj = nn.Linear(max_entry_dim, width)
         self.name_proj = nn.Linear(text_dim, width)
-        self.name_scale = None
-        if value_mixing == "film":
-            # built without drawing from torch's RNG: every module after this one starts from
-            # the weights it gets with "add"
-            with torch.random.fork_rng(devices=[]):
-                self.name_scale = nn.Linear(text_dim, width)
-            nn.init.zeros_(self.name_scale.weight)
-            nn.init.zeros_(self.name_scale.bias)
         self.names: dict[str, int] = {}
         # also return each token's name part (what an entry is, whatever its value): the
         # key-pose head chooses frames by it
@@ -239,8 +221,6 @@ class StateDictTokenizer(nn.Module):
             values = values + self.obs_noise * torch.randn_like(values)
         names = self.name_table[index]
         projected = self.value_proj(values)
-        if self.name_scale is not None:
-            projected = projected * (1 + self.name_scale(names))
         name_tokens = self.name_proj(names)
         tokens = projected + name_tokens
         mask = torch.ones(tokens.shape[:-1], dtype=torch.bool, device=tokens.device)
@@ -269,7 +249,6 @@ class RGBDTokenizer(nn.Module):
         max_entry_dim: as :class:`StateDictTokenizer`, for the proprioception entries.
         depth_scale: depth units to metres (ManiSkill: millimetres).
         obs_noise: as :class:`StateDictTokenizer`, on the proprioception values.
-        value_mixing: as :class:`StateDictTokenizer`, for the proprioception tokens.
 
     Example:
         >>> import torch
@@ -284,7 +263,7 @@ class RGBDTokenizer(nn.Module):
 
     def __init__(self, width: int, cameras: Sequence[str], image_size: tuple[int, int],
                  patch_size: int = 16, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
-                 depth_scale: float = 1e-3, obs_noise: float = 0.0, value_mixing: str = "add"):
+                 depth_scale: float = 1e-3, obs_noise: float = 0.0):
         super().__init__()
         h, w = image_size
         if h % patch_size or w % patch_size:
@@ -295,8 +274,7 @@ class RGBDTokenizer(nn.Module):
         self.view = nn.Parameter(torch.zeros(len(self.cameras), width))
         nn.init.normal_(self.position, std=0.02)
         nn.init.normal_(self.view, std=0.02)
-        self.state = StateDictTokenizer(width, max_entry_dim, text_dim, obs_noise=obs_noise,
-                                        value_mixing=value_mixing)
+        self.state = StateDictTokenizer(width, max_entry_dim, text_dim, obs_noise=obs_noise)
 
     def _camera_tokens(self, data: TensorDictBase, batch_dims: int) -> torch.Tensor:
         tokens = []

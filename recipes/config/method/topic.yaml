@@ -8,11 +8,10 @@ options:
   lambda1: 0.2           # task-specific share (paper Table 5)
   lambda2: 0.8           # W_base share
   relation: similarity   # s_ij: similarity | distance | softmax
-  temperature: 0.1       # softmax relation and new_task_init: graph only
+  temperature: 0.1       # softmax relation only
   ces_normalize: false   # true: divide the merge by its coefficient sum (ours; the paper's is unnormalised)
   task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
   weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)
-  new_task_init: current # a new task's W starts from: current (the shared head) | graph (its nearest nodes' W; ours)
   prompt_attention: full # full | read_only: whether language/observation tokens attend to the prompts (ours)
   prompt_gate: false     # true: per-task gate g on X_hat + g * h(P_hat), starting at zero (ours)
   base_prompts: false    # true: the base tasks' prompts are trained in stage 1 too, with R and W_base (ours)

@@ -7,7 +7,6 @@ options:
   descriptor_samples: 512
   task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
   weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)
-  new_task_init: current # a new task's W starts from: current (the shared head) | graph (its nearest nodes' W; ours)
   prompt_attention: full # full | read_only: whether language/observation tokens attend to the prompts (ours)
   prompt_gate: false     # true: per-task gate g on X_hat + g * h(P_hat), starting at zero (ours)
   base_prompts: false    # true: the base tasks' prompts are trained in stage 1 too, with R and W_base (ours)

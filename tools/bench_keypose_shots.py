@@ -60,6 +60,9 @@ def main(argv=None) -> int:
     parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
     parser.add_argument("--base-policy", default=None,
                         help="a base session's policy.pt (its recipe's default policy settings): start there")
+    parser.add_argument("--wordings", default="instruction", choices=["instruction", "paraphrases"],
+                        help="training samples worded by the instruction alone or by the suite's "
+                             "paraphrases too (the recipes' default: paraphrases)")
     parser.add_argument("--save-policy", default=None,
                         help="write the trained policy's state_dict here (to trace its episodes)")
     args = parser.parse_args(argv)
@@ -70,6 +73,7 @@ def main(argv=None) -> int:
         SessionReplayBuffers,
         draw_shots,
         select_episodes,
+        wording_ids,
     )
     from topic_rl.data.generate import demo_entry
     from topic_rl.data.store import load_demos
@@ -89,7 +93,7 @@ def main(argv=None) -> int:
     demos = select_episodes(load_demos(demo_entry(task)), episodes)
     buffers = SessionReplayBuffers(ActionTargets("keypose", 1, samples=args.samples),
                                    action_dim=suite.action_dim, seed=args.seed)
-    part = buffers.add_session(0, {task.name: demos}, {task.name: task.instruction_id},
+    part = buffers.add_session(0, {task.name: demos}, {task.name: wording_ids(task, args.wordings)},
                                keyframe_rules={task.name: task.keyframes})
     encoder = FrozenTextEncoder()
     torch.manual_seed(args.seed)
@@ -120,7 +124,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "samples": args.samples, "steps": args.steps,
-           "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "lr": args.lr, "object_shift": args.object_shift,
+           "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
            "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")

@@ -49,7 +49,7 @@ session:                 # every incremental session
   warmup_steps: 20
   grad_clip: 1.0
   loss_function: l1
-  object_shift: 0.15     # key poses: objects moved apart at random in training (m, BENCHMARKS.md "Object shift"; 0: off)
+  object_shift: 0.15     # key poses: objects moved apart at random in training (m, BENCHMARKS.md, the diagonal; 0: off)
   checkpoint_every: 100000
 eval:                    # with policy.action=keypose, steps_per_chunk and temporal_ensemble do not apply
   executor: null         # key poses: KeyPoseEnv's ExecutorConfig fields (null: its defaults)

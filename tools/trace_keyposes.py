@@ -1,0 +1,74 @@
+"""Print a saved key-pose policy's evaluation episodes key pose by key pose.
+
+For each episode (the ones ``Evaluator.run_episodes`` plays for the task's first evaluation
+seeds): at every query, the tcp pose, an object's position and the direction of its x axis
+(a peg's long axis), and the key pose the policy sent (position, quaternion wxyz, gripper).
+The policy is built with ``tools/bench_keypose_shots.py``'s defaults (the recipes' key-pose
+policy) and loaded from a state dict that script wrote with ``--save-policy``.
+
+    python tools/bench_keypose_shots.py --suite envs/mini.yaml --task LiftPegUpright --shots 1 \\
+        --shot-seed 0 --object-shift 0.15 --save-policy outputs/trace/peg.pt
+    python tools/trace_keyposes.py --suite envs/mini.yaml --task LiftPegUpright \\
+        --policy outputs/trace/peg.pt --object obj_pose --episodes 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+import topic_rl  # noqa: F401  (Vulkan before sapien)
+
+
+def _fmt(v: torch.Tensor) -> str:
+    return "[" + ",".join(f"{x:.3f}" for x in v.tolist()) + "]"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", required=True)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--policy", required=True, help="a state dict from bench_keypose_shots.py --save-policy")
+    parser.add_argument("--object", default="obj_pose", help="the extra/<entry> whose pose is printed")
+    parser.add_argument("--episodes", type=int, default=3)
+    args = parser.parse_args(argv)
+
+    from topic_rl.envs import load_suite
+    from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.modules.policy import make_policy
+    from topic_rl.modules.text import FrozenTextEncoder
+    from topic_rl.poses import quat_to_matrix
+
+    torch.set_num_threads(1)
+    path = Path(args.policy)
+    if not path.is_file():
+        sys.exit(f"--policy {path}: no such file; write one with bench_keypose_shots.py --save-policy")
+    suite = load_suite(args.suite)
+    task = suite.task(args.task)
+    policy = make_policy(suite.instructions, FrozenTextEncoder(), [], action_dim=suite.action_dim, horizon=1,
+                         action="keypose", obs_noise=0.1, positions="tcp", keypose_offsets="choose",
+                         keypose_min_move=(0.005, 0.05))
+    policy.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
+    evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=1, backend="serial",
+                                            steps_per_chunk=1, temporal_ensemble=False, action="keypose",
+                                            progress=False))
+    for seed in evaluator.seeds(task, 0):
+        queries: list = []  # each TensorDict gets its "action" once the policy has acted on it
+        success = evaluator.play_episode(policy, task, seed, on_step=lambda td, env, q=queries: q.append(td))
+        print(f"seed {seed}: success {success}")
+        for td in queries:
+            extra = td["observation", "extra"]
+            if args.object not in extra.keys():
+                sys.exit(f"--object {args.object}: not in {task.name}'s observation (extra: {sorted(extra.keys())})")
+            obj = extra[args.object]
+            sent = td.get("action", None)
+            print(f"  tcp {_fmt(extra['tcp_pose'])}  {args.object} {_fmt(obj[:3])} "
+                  f"x-axis {_fmt(quat_to_matrix(obj[3:7])[:, 0])}  -> {'-' if sent is None else _fmt(sent)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

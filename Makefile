@@ -15,7 +15,7 @@ test-slow: setup
 
 demo: setup
 	$(PY) tools/make_demos.py --suite envs/$(SUITE).yaml
-	$(PY) recipes/grid.py --config-name demo suite=$(SUITE)
+	$(PY) recipes/grid.py --config-name demo suite=$(SUITE) $(ARGS)
 
 demos-full: setup
 	$(PY) tools/make_demos.py --suite envs/fsail15.yaml

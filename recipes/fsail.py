@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import hydra
@@ -57,13 +58,15 @@ def run(cfg: DictConfig) -> float:
     encoder = FrozenTextEncoder()
     policy = make_cfg_policy(cfg, suite, encoder)
     logger = make_logger(cfg, out, f"{cfg.method.name}-{suite.name}-{cfg.shots}shot-seed{cfg.seed}")
-    strategy = make_strategy(cfg.method.name, policy, encoder, base=bc_config(cfg.train),
-                             session=bc_config(cfg.session), logger=logger,
+    # progress bars off: jobs side by side on one terminal print one line per session instead
+    progress = {"progress": bool(cfg.get("progress", True))}
+    strategy = make_strategy(cfg.method.name, policy, encoder, base=replace(bc_config(cfg.train), **progress),
+                             session=replace(bc_config(cfg.session), **progress), logger=logger,
                              **OmegaConf.to_container(cfg.method.options, resolve=True))
     wordings = cfg.get("wordings", "instruction")
     stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=make_targets(cfg),
                          memory_per_task=strategy.memory_per_task, access=strategy.access, wordings=wordings)
-    evaluator = Evaluator(suite, make_eval_config(cfg))
+    evaluator = Evaluator(suite, replace(make_eval_config(cfg), **progress))
     suite_text = Path(suite.path).read_text()
     extra = [] if suite is full_suite else [cfg.base_tasks]
     if wordings != "instruction":  # the base session trains on them too: its own folder
@@ -74,7 +77,7 @@ def run(cfg: DictConfig) -> float:
     base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)
     base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
     # settings that change no result, and wordings at its default (runs from before it resume)
-    identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes")
+    identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes", "progress")
                                            and not (k == "wordings" and cfg[k] == "instruction")])
     result = run_fsail(strategy, stream, evaluator, out_dir=out, logger=logger, base_dir=base_dir,
                        run_info={"config": OmegaConf.to_container(cfg, resolve=True),

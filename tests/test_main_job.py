@@ -1,7 +1,7 @@
 """The main job end to end on the shipped mini suite, at tiny sizes (slow: over 10 minutes).
 
 The same two steps as `make demo`: the demos, then the grid recipe with the demo config
-(every method x 1 and 5 shots), only with a few training steps and one episode per task.
+(every method, 5 shots, two jobs at a time), only with a few training steps and one episode per task.
 """
 
 import json
@@ -31,9 +31,11 @@ def test_mini_demos_and_grid(tmp_path):
                               text=True, timeout=3000)
         assert proc.returncode == 0, proc.stderr[-3000:]
     assert len(list((tmp_path / "cache" / "demos").iterdir())) == 5
-    assert "mini, 1-shot: accuracy (%)" in proc.stdout and "| joint (reference: all data) |" in proc.stdout
+    assert "mini, 5-shot: accuracy (%)" in proc.stdout and "| joint (reference: all data) |" in proc.stdout
+    assert "New tasks, in their session" in proc.stdout
+    assert "Loading weights" not in proc.stdout + proc.stderr  # the jobs' output stays readable
     for method in ("finetune", "replay", "ewc", "sprompts", "tsp", "topic", "joint"):
-        for shots in (1, 5):
+        for shots in (5,):
             result = json.loads((out / method / f"{shots}shot" / "seed0" / "results.json").read_text())
             assert result["complete"] and len(result["acc_matrix"]) == 3
     assert (out / "report" / "sessions_mini_5shot.tex").is_file()

@@ -16,6 +16,14 @@ untrained, so both run every episode to the time limit: env steps/s and episodes
 their ratio.
 
     python tools/bench_eval.py --actions --task PickCube --episodes 10
+
+``--runs KEYPOSE_RUN DENSE_RUN`` makes the same comparison with trained policies: two
+``recipes/base.py`` run folders (one with ``policy.action=keypose``, one with ``dense``), each
+evaluated as its recipe evaluates it (the run's own ``eval`` settings, serial backend), so a
+policy that succeeds early ends its episodes early; success is reported beside the rates.
+
+    python tools/bench_eval.py --actions --task PickCube --episodes 10 \
+        --runs outputs/base/mini/keypose outputs/base/mini/dense
 """
 
 from __future__ import annotations
@@ -38,6 +46,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--temporal-ensemble", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--actions", action="store_true", help="key poses against dense chunks (serial)")
+    parser.add_argument("--runs", nargs=2, default=None, metavar=("KEYPOSE_RUN", "DENSE_RUN"),
+                        help="with --actions: trained policies, from two recipes/base.py run folders")
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.actions:
@@ -101,35 +111,57 @@ def compare_actions(args) -> None:
     from topic_rl.modules.policy import make_policy
     from topic_rl.modules.text import FrozenTextEncoder
 
-    suite = load_suite(args.suite)
-    task = suite.task(args.task)
-    env = make_env(task, suite)
-    keys = env.reset()["observation"].keys(True, True)
-    env.close()
-    encoder = FrozenTextEncoder()
     policies, configs = {}, {}
-    for action, horizon, stride in (("dense", 16, 4), ("keypose", 1, 1)):
-        torch.manual_seed(0)
-        policies[action] = make_policy(suite.instructions, encoder, keys, action_dim=suite.action_dim,
-                                       horizon=horizon, action=action).eval()
-        configs[action] = EvalConfig(num_workers=2, backend="serial", progress=False, temporal_ensemble=False,
-                                     steps_per_chunk=stride, action=action)
+    if args.runs:
+        import dataclasses
+        import sys
+        from pathlib import Path
+
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+        from utils import load_base_run, make_eval_config
+
+        for run in args.runs:
+            cfg, suite, _, policy, _ = load_base_run(Path(run))
+            action = cfg.policy.get("action", "dense")
+            if action in policies:
+                raise SystemExit(f"--runs: both folders hold a {action} policy; pass one keypose and one dense run")
+            policies[action] = policy.eval()
+            configs[action] = dataclasses.replace(make_eval_config(cfg), num_workers=2, backend="serial",
+                                                  progress=False)
+        task = suite.task(args.task)
+    else:
+        suite = load_suite(args.suite)
+        task = suite.task(args.task)
+        env = make_env(task, suite)
+        keys = env.reset()["observation"].keys(True, True)
+        env.close()
+        encoder = FrozenTextEncoder()
+        for action, horizon, stride in (("dense", 16, 4), ("keypose", 1, 1)):
+            torch.manual_seed(0)
+            policies[action] = make_policy(suite.instructions, encoder, keys, action_dim=suite.action_dim,
+                                           horizon=horizon, action=action).eval()
+            configs[action] = EvalConfig(num_workers=2, backend="serial", progress=False, temporal_ensemble=False,
+                                         steps_per_chunk=stride, action=action)
     seeds = list(range(task.eval_seed, task.eval_seed + args.episodes))
     steps = {a: [] for a in policies}
     episodes = {a: [] for a in policies}
+    success = {a: [] for a in policies}
     for _ in range(args.rounds):
         for action, policy in policies.items():
             evaluator = Evaluator(suite, configs[action])
             t0 = time.perf_counter()
-            evaluator.run_episodes(policy, task, seeds)
+            success[action].append(evaluator.run_episodes(policy, task, seeds).float().mean().item())
             total = time.perf_counter() - t0 - evaluator.startup_s
             steps[action].append(evaluator.steps / total)
             episodes[action].append(len(seeds) / total)
     med = {a: statistics.median(v) for a, v in steps.items()}
-    out = {"task": task.name, "episodes": args.episodes,
+    out = {"task": task.name, "episodes": args.episodes, "trained": bool(args.runs),
+           **{f"success_{a}": round(statistics.mean(v), 3) for a, v in success.items()},
            **{f"steps_per_s_{a}": round(v, 1) for a, v in med.items()},
            **{f"episodes_per_s_{a}": round(statistics.median(v), 3) for a, v in episodes.items()},
-           "keypose_over_dense_steps_ratio": round(med["keypose"] / med["dense"], 3)}
+           "keypose_over_dense_steps_ratio": round(med["keypose"] / med["dense"], 3),
+           "keypose_over_dense_episodes_ratio": round(statistics.median(episodes["keypose"])
+                                                      / statistics.median(episodes["dense"]), 3)}
     print(json.dumps(out))
 
 

@@ -65,6 +65,9 @@ def main(argv=None) -> int:
                              "paraphrases too (the recipes' default: paraphrases)")
     parser.add_argument("--save-policy", default=None,
                         help="write the trained policy's state_dict here (to trace its episodes)")
+    parser.add_argument("--load-policy", default=None,
+                        help="a state dict written by --save-policy: evaluate it instead of training "
+                             "(inference settings such as --min-move may differ from its run's)")
     args = parser.parse_args(argv)
 
     from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization
@@ -101,7 +104,12 @@ def main(argv=None) -> int:
                          action="keypose", obs_noise=args.obs_noise, positions=args.positions,
                          keypose_offsets=args.offsets,
                          keypose_min_move=tuple(args.min_move) if args.min_move else None)
-    if args.base_policy:
+    if args.load_policy:
+        path = Path(args.load_policy)
+        if not path.is_file():
+            sys.exit(f"--load-policy {path}: no such file; write one with --save-policy")
+        policy.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
+    elif args.base_policy:
         path = Path(args.base_policy)
         if not path.is_file():
             sys.exit(f"--base-policy {path}: no such file; pass a shared base session's policy.pt")
@@ -111,11 +119,12 @@ def main(argv=None) -> int:
     else:
         fit_normalization(policy, part, encoder, actions=True)
     t0 = time.time()
-    BCTrainer(policy, BCConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                               warmup_steps=args.warmup, object_shift=args.object_shift,
-                               progress=False)).fit(part)
+    if not args.load_policy:
+        BCTrainer(policy, BCConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                                   warmup_steps=args.warmup, object_shift=args.object_shift,
+                                   progress=False)).fit(part)
     train_s = time.time() - t0
-    if args.save_policy:
+    if args.save_policy and not args.load_policy:
         Path(args.save_policy).parent.mkdir(parents=True, exist_ok=True)
         torch.save(policy.state_dict(), args.save_policy)
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2, backend="serial",
@@ -124,7 +133,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "samples": args.samples, "steps": args.steps,
-           "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
+           "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
            "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")

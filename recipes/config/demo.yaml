@@ -1,15 +1,26 @@
-# `make demo`: the grid (every method x 1 and 5 shots, seed 0) on mini, sized to finish in
-# about an hour on 2 CPU cores (BENCHMARKS.md). The full settings are the grid's defaults (grid.yaml).
+# `make demo`: the grid (every method, 5 shots, seed 0) on mini, sized to finish, set-up
+# included, in about 20 minutes on 2 CPU cores (BENCHMARKS.md, "make demo"): a small base
+# session (as good as 4x the samples on mini's 10 evaluation episodes), short sessions, 5
+# evaluation episodes per task (+-20 points per task), two jobs at a time. Both shot counts:
+#   make demo ARGS="shots=1,5"          (about twice the grid's time)
+# The full settings are the grid's defaults (grid.yaml):
 #   python recipes/grid.py --config-name demo
 defaults:
   - grid
+  - override hydra/launcher: local
   - _self_
 suite: mini
 train:
-  steps: 3000
+  steps: 400
+  batch_size: 128
 session:
   steps: 150
 eval:
   episodes: 5
   repeats: 1
+progress: false          # two jobs share the terminal: one line per session each, no bars
 out_root: outputs/demo/${suite}
+hydra:
+  sweeper:
+    params:
+      shots: "5"

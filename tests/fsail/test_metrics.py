@@ -30,12 +30,16 @@ def test_metrics_equal_hand_computation():
     assert m["nbt"] == pytest.approx(sum(nbt) / 3)
     auc = [(0.8 + 0.4 + 0.2) / 3, (0.6 + 0.6 + 0.4) / 3, (0.5 + 0.3) / 2, 0.9]
     assert m["auc"] == pytest.approx(sum(auc) / 4)
+    # the new tasks in the session that brought them; the base tasks after the last session
+    assert m["new_task_acc"] == pytest.approx((0.5 + 0.9) / 2)
+    assert m["base_final_acc"] == pytest.approx((0.2 + 0.4) / 2)
 
 
 def test_partial_matrix_and_repeats():
     acc = torch.tensor([[0.5, 1.0, NAN]])
     m = compute_metrics(acc, intro=[0, 0, 1])
     assert m["average_acc"] == pytest.approx(0.75) and math.isnan(m["forgetting"])
+    assert math.isnan(m["new_task_acc"]) and m["base_final_acc"] == pytest.approx(0.75)
     reps = torch.stack([acc, acc * 0.5])
     r = metrics_over_repeats(reps, intro=[0, 0, 1])
     assert r["average_acc"] == pytest.approx((0.75 + 0.375) / 2)

@@ -38,6 +38,11 @@ def test_tables_and_files(tmp_path):
     md = session_table(summary, "t")
     assert md.index("| finetune |") < md.index("| replay |") < md.index("| joint (reference: all data) |")
     assert "65.0 ± 5.0" in md
+    # new task C in session 1 (0.4, 0.2 over seeds), base tasks A, B after it; computed from
+    # the matrix since these results.json files carry no such metric
+    assert summary["finetune"]["new_task_acc"][0] == pytest.approx(0.3)
+    assert summary["finetune"]["base_final_acc"][0] == pytest.approx((0.1 + 0.1) / 2)
+    assert "New tasks, in their session" in md and "| 30.0 ± 10.0 | 10.0 ± 0.0 |" in md
     tex = session_table(summary, "t", latex=True)
     assert "\\begin{tabular}" in tex and "$\\pm$" in tex
     per_task = task_table(runs[:2], "t")

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import torch
 
-METRICS = ("average_acc", "final_acc", "forgetting", "bwt", "fwt", "nbt", "auc")
+METRICS = ("average_acc", "final_acc", "forgetting", "bwt", "fwt", "nbt", "auc", "new_task_acc", "base_final_acc")
 
 
 def _nanmean(x: torch.Tensor) -> float:
@@ -59,6 +59,9 @@ def compute_metrics(acc: torch.Tensor, intro: Sequence[int]) -> dict:
             nbt.append(float((acc[s, i] - after).mean()))
         auc.append(float((acc[s, i] + after.sum()) / (after.numel() + 1)))
     mean = lambda v: sum(v) / len(v) if v else float("nan")  # noqa: E731
+    # what a table must show beside Average Acc.: were the new tasks learned, were the base kept
+    new = [float(acc[s, i]) for i, s in enumerate(intro) if 0 < s <= last]
+    base_final = [float(acc[last, i]) for i, s in enumerate(intro) if s == 0]
     return {
         "per_session_acc": per_session.tolist(),
         "average_acc": float(per_session.mean()),
@@ -68,6 +71,8 @@ def compute_metrics(acc: torch.Tensor, intro: Sequence[int]) -> dict:
         "fwt": mean(fwt),
         "nbt": mean(nbt),
         "auc": mean(auc),
+        "new_task_acc": mean(new),
+        "base_final_acc": mean(base_final),
         "seen_tasks": int((intro_t <= last).sum()),
     }
 

@@ -67,6 +67,18 @@ def group(results: list[dict]) -> dict:
     return out
 
 
+def _metric(result: dict, key: str) -> float:
+    """A run's metric; computed from its accuracy matrix where its results.json predates it."""
+    if key in result["metrics"]:
+        return result["metrics"][key]
+    import torch
+
+    from topic_rl.fsail.metrics import compute_metrics
+
+    acc = torch.tensor([[float("nan") if v is None else v for v in row] for row in result["acc_matrix"]])
+    return compute_metrics(acc, result["task_session"])[key]
+
+
 def summarize(runs: dict[str, list[dict]], baseline: str = "finetune") -> dict:
     """Per method: per-session and Average Acc. mean/std over seeds, Final Improv."""
     summary = {}
@@ -80,6 +92,7 @@ def summarize(runs: dict[str, list[dict]], baseline: str = "finetune") -> dict:
             "average_acc": _mean_std([r["metrics"]["average_acc"] for r in rs]),
             "average_acc_eval_std": _mean_std([r["metrics"]["average_acc_std"] for r in rs])[0],
             **{k: _mean_std([r["metrics"][k] for r in rs]) for k in ("forgetting", "bwt", "fwt", "nbt", "auc")},
+            **{k: _mean_std([_metric(r, k) for r in rs]) for k in ("new_task_acc", "base_final_acc")},
         }
     if baseline in summary:
         base = summary[baseline]["average_acc"][0]
@@ -101,19 +114,22 @@ def _pm(ms: tuple[float, float], latex: bool = False) -> str:
 
 def session_table(summary: dict, title: str, baseline: str = "finetune", latex: bool = False) -> str:
     """Methods x sessions, Average Acc., Final Improv. (percent; ± std over training seeds,
-    left out where every method has a single seed)."""
+    left out where every method has a single seed), then the two numbers Average Acc. hides:
+    the new tasks in the session that brought them, and the base tasks after the last one."""
     methods = _order(summary)
     single = all(len(s["seeds"]) == 1 for s in summary.values())
     pm = (lambda v, latex=False: _pct(v[0])) if single else _pm  # noqa: E731
     sessions = max(len(s["per_session"]) for s in summary.values())
-    header = ["Method", *[str(t) for t in range(sessions)], "Average Acc.", f"Final Improv. (vs {baseline})"]
+    header = ["Method", *[str(t) for t in range(sessions)], "Average Acc.", f"Final Improv. (vs {baseline})",
+              "New tasks, in their session", "Base tasks, at the end"]
     rows = []
     for m in methods:
         s = summary[m]
         label = f"{m} (reference: all data)" if s["reference"] else m
         improv = s.get("final_improv")
         improv_s = "–" if improv is None or m == baseline or s["reference"] else f"{100 * improv:+.1f}"
-        rows.append([label, *[pm(v, latex) for v in s["per_session"]], pm(s["average_acc"], latex), improv_s])
+        rows.append([label, *[pm(v, latex) for v in s["per_session"]], pm(s["average_acc"], latex), improv_s,
+                     pm(s["new_task_acc"], latex), pm(s["base_final_acc"], latex)])
     return _render(header, rows, title, latex)
 
 

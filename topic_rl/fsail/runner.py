@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -36,6 +37,7 @@ from topic_rl.fsail.stream import FSAILStream
 from topic_rl.io import atomic_save, atomic_write_text, exclusive
 
 CHECKPOINT = "checkpoint.pt"
+log = logging.getLogger(__name__)
 
 
 class RunCheckpointError(RuntimeError):
@@ -158,6 +160,10 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         eval_s = time.time() - tic
         times.append({"session": t, "train_s": train_s, "eval_s": eval_s, **{
             k: v for k, v in train_stats.items() if isinstance(v, (int, float, str))}})
+        # one line per session (under Hydra: the console and the job's log file)
+        log.info("%s: session %d of %d done (train %.0f s, eval %.0f s): %s", Path(out_dir).as_posix(), t,
+                 stream.num_sessions - 1, train_s, eval_s,
+                 ", ".join(f"{name} {float(acc[:, t, columns[name]].mean()):.2f}" for name in row))
         if logger is not None:
             logger.log_scalar("fsail/session_acc", float(torch.nanmean(acc[:, t]).item()), step=t)
             for name in row:

@@ -45,7 +45,7 @@ def main(cfg: DictConfig) -> None:
     from topic_rl.logs import library_logs_to
     from topic_rl.modules.text import FrozenTextEncoder
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(int(cfg.get("threads", 1)))
     out = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
     library_logs_to(out / "library.log")  # ManiSkill's per-env warnings: not the user's to act on
     suite = make_suite(cfg.suite)

@@ -77,12 +77,12 @@ def run(cfg: DictConfig) -> float:
     base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)
     base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
     # settings that change no result, and wordings at its default (runs from before it resume)
-    identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes", "progress")
+    identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes", "progress", "base_threads")
                                            and not (k == "wordings" and cfg[k] == "instruction")])
     result = run_fsail(strategy, stream, evaluator, out_dir=out, logger=logger, base_dir=base_dir,
                        run_info={"config": OmegaConf.to_container(cfg, resolve=True),
                                  "identity": OmegaConf.to_container(identity, resolve=True)},
-                       shot_seed_episodes=cfg.shot_seed_episodes)
+                       shot_seed_episodes=cfg.shot_seed_episodes, base_threads=cfg.get("base_threads"))
     m = result["metrics"]
     print(f"{cfg.method.name} {suite.name} {cfg.shots}-shot seed {cfg.seed}: per-session accuracy "
           + " ".join(f"{100 * v:.1f}" for v in m["per_session_acc"])

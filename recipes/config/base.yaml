@@ -4,6 +4,7 @@
 suite: mini              # envs/<suite>.yaml
 seed: 0
 wordings: paraphrases     # training samples worded by: paraphrases (the suite's instruction and paraphrases) | instruction (as recipes/fsail.py)
+threads: 1                # torch threads: 1 where jobs share the cores; a run alone may use every core
 train_seed_episodes: 10   # also roll out from this many training-demo initial states (0: skip)
 policy:
   width: 128

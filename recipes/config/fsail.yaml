@@ -11,6 +11,7 @@ seed: 0                  # training seed: shots drawn, batches, initialisation
 base_tasks: null         # keep only the first k base tasks (the base-task ablation); null: all
 wordings: paraphrases    # what samples are worded with: paraphrases (each sample one of the suite's instruction and paraphrases; never eval_paraphrases) | instruction (BENCHMARKS.md, "Task lookup")
 out_root: outputs/fsail/${suite}
+base_threads: null       # torch threads while the base session trains (0: every core; null: 1, as the sessions): the jobs sharing it wait for it
 progress: true           # progress bars (false: one log line per session; the demo's side-by-side jobs)
 shot_seed_episodes: 0    # >0: after each incremental session, also roll out from the new tasks' own shot seeds (diagnostic)
 policy:

@@ -20,7 +20,7 @@ def encoder():
 
 
 def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, shot_seed_episodes=0,
-         action="dense", **options):
+         action="dense", base_threads=None, **options):
     torch.manual_seed(0)
     horizon = 4 if action == "dense" else 1
     # key poses as the recipes run them: the scene seen from the gripper, chosen templates
@@ -36,7 +36,8 @@ def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, sho
     evaluator = Evaluator(suite, EvalConfig(episodes=1, repeats=1, num_workers=1, progress=False,
                                             action=action, steps_per_chunk=None if action == "dense" else 1))
     return run_fsail(strategy, stream, evaluator, out_dir=out, base_dir=base_dir, stop_after=stop_after,
-                     run_info={"method": method}, shot_seed_episodes=shot_seed_episodes)
+                     run_info={"method": method}, shot_seed_episodes=shot_seed_episodes,
+                     base_threads=base_threads)
 
 
 def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, demo_cache, encoder, tmp_path):
@@ -65,6 +66,34 @@ def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, d
     with pytest.raises(RunCheckpointError, match=r"checkpoint.pt: unreadable run checkpoint .*delete it"):
         _run("finetune", tiny_suite, demo_cache, encoder, bad.parent)
     assert bad.stat().st_size == 1000
+
+
+def test_base_threads_apply_while_the_base_session_trains_and_are_restored(tiny_suite, demo_cache, encoder,
+                                                                         tmp_path, monkeypatch):
+    import os
+
+    from topic_rl.continual.base import Strategy
+    from topic_rl.fsail.runner import torch_threads
+
+    seen, fit = [], Strategy.fit
+
+    def recording_fit(self, session, *args, **kwargs):
+        seen.append((session.index, torch.get_num_threads()))
+        return fit(self, session, *args, **kwargs)
+
+    monkeypatch.setattr(Strategy, "fit", recording_fit)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _run("finetune", tiny_suite, demo_cache, encoder, tmp_path / "run", base_threads=0)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [(0, len(os.sched_getaffinity(0))), (1, 1)]
+    with torch_threads(None):  # None leaves them as they are
+        assert torch.get_num_threads() == before
+    with pytest.raises(ValueError, match="base_threads must be >= 0"):
+        run_fsail(None, None, None, out_dir=tmp_path / "bad", base_threads=-1)
 
 
 @pytest.mark.slow

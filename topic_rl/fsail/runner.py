@@ -26,6 +26,7 @@ import contextlib
 import hashlib
 import json
 import logging
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -81,8 +82,13 @@ def fingerprints_match(stored: dict, current: dict, suite_path: str | Path) -> b
 
 def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, logger=None,
               base_dir: str | Path | None = None, stop_after: int | None = None,
-              run_info: dict | None = None, shot_seed_episodes: int = 0) -> dict:
+              run_info: dict | None = None, shot_seed_episodes: int = 0,
+              base_threads: int | None = None) -> dict:
     """Run (or resume) ``strategy`` on ``stream``; returns the run's result dict.
+
+    ``base_threads``: torch threads while session 0 trains (``0``: every core this process may
+    use; ``None``: as set). The base session is a grid's serial part: the jobs sharing it wait
+    for it, so their cores are free while one job trains it.
 
     ``shot_seed_episodes`` > 0 also rolls the policy out after each incremental session from
     the initial states of (up to that many of) each new task's own training shots: success
@@ -95,6 +101,8 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
     ``run_info["identity"]`` (default: all of ``run_info``) must match a checkpoint's to
     resume from it.
     """
+    if base_threads is not None and base_threads < 0:
+        raise ValueError(f"base_threads must be >= 0 (0: every core) or None, got {base_threads}")
     out_dir = Path(out_dir)
     tasks = stream.task_order()
     intro = [next(s for s in range(stream.num_sessions) if t in stream.tasks_seen(s)) for t in tasks]
@@ -139,7 +147,8 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
                 train_stats = {"shared_base": str(base)}
             else:
                 ckpt = (base / "train.pt") if base is not None else out_dir / f"session{t}_train.pt"
-                train_stats = strategy.fit(session, checkpoint=ckpt)
+                with torch_threads(base_threads if t == 0 else None):
+                    train_stats = strategy.fit(session, checkpoint=ckpt)
                 if base is not None:
                     atomic_save(strategy.base_state(), base / "policy.pt")
                 ckpt.unlink(missing_ok=True)
@@ -161,7 +170,7 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         times.append({"session": t, "train_s": train_s, "eval_s": eval_s, **{
             k: v for k, v in train_stats.items() if isinstance(v, (int, float, str))}})
         # one line per session (under Hydra: the console and the job's log file)
-        log.info("%s: session %d of %d done (train %.0f s, eval %.0f s): %s", Path(out_dir).as_posix(), t,
+        log.info("%s: session %d of %d done (train %.0f s, eval %.0f s): %s", _shown(out_dir), t,
                  stream.num_sessions - 1, train_s, eval_s,
                  ", ".join(f"{name} {float(acc[:, t, columns[name]].mean()):.2f}" for name in row))
         if logger is not None:
@@ -178,6 +187,30 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         result = make_result(acc[:, : last + 1], tasks, intro, stream, strategy, run_info, times,
                              complete=last == stream.num_sessions - 1, shot_seed=shot_seed, lookup=lookup)
     return result
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """torch's intra-op threads set to ``n`` inside (``0``: every core this process may use;
+    ``None``: unchanged), restored after."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n or len(os.sched_getaffinity(0)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _shown(path) -> str:
+    """``path`` as a log line names it: relative to the working directory where it lies below it."""
+    path = Path(path).absolute()
+    try:
+        return path.relative_to(Path.cwd()).as_posix()
+    except ValueError:
+        return path.as_posix()
 
 
 def _check_memory(stream, state, path, start: int) -> None:

@@ -18,6 +18,7 @@ session:
 eval:
   episodes: 5
   repeats: 1
+base_threads: 0          # the shared base trains on every core while the other job waits for it
 progress: false          # two jobs share the terminal: one line per session each, no bars
 out_root: outputs/demo/${suite}
 hydra:

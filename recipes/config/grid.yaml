@@ -8,7 +8,7 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      method: finetune,replay,ewc,sprompts,tsp,topic,joint
+      method: finetune,replay,ewc,sprompts,lora,packnet,tsp,topic,joint
       shots: 1,5
       seed: "0"
   callbacks:

@@ -213,10 +213,35 @@ def test_checkpoints_and_the_base_evaluation_match_by_suite_content_not_path(tin
     assert not fingerprints_match({**legacy, "suite": str(copy.with_name("other.yaml"))}, current, tiny_suite_path)
 
 
+@pytest.mark.parametrize("method, options", [("lora", {"rank": 4}), ("packnet", {"retrain_steps": 5})])
+def test_adapter_methods_resume_after_kill_between_sessions_with_identical_matrix(method, options, tiny_suite,
+                                                                                  demo_cache, encoder, tmp_path):
+    full = _run(method, tiny_suite, demo_cache, encoder, tmp_path / "full", action="keypose", **options)
+    assert full["complete"] and all(v is not None for v in full["acc_matrix"][1])
+    part = _run(method, tiny_suite, demo_cache, encoder, tmp_path / "killed", action="keypose", stop_after=0,
+                **options)
+    assert not part["complete"]
+    resumed = _run(method, tiny_suite, demo_cache, encoder, tmp_path / "killed", action="keypose", **options)
+    assert resumed["acc_per_repeat"] == full["acc_per_repeat"]
+    a, b = (torch.load(tmp_path / run / "checkpoint.pt", weights_only=False)["strategy"] for run in ("full", "killed"))
+    assert a["slots"] == b["slots"] == {"PushCube": 0, "PullCube": 1, "PickCube": 2}
+    assert all(torch.equal(a["policy"][k], b["policy"][k]) for k in a["policy"]
+               if isinstance(a["policy"][k], torch.Tensor))  # bit for bit
+    if method == "lora":  # every task's folded weights
+        for wa, wb in zip(a["task_weights"], b["task_weights"], strict=True):
+            wa, wb = TensorDict(wa, []).flatten_keys("."), TensorDict(wb, []).flatten_keys(".")
+            assert all(torch.equal(wa[k], wb[k]) for k in wa.keys())
+    else:  # every element's owner
+        assert all(torch.equal(a["owner"][k], b["owner"][k]) for k in a["owner"])
+    saved = json.loads((tmp_path / "full" / "results.json").read_text())
+    assert saved["lookup_accuracy"] == 1.0 and saved["method"] == method
+    assert ("adapter_params" if method == "lora" else "packnet_elements") in saved["extras"]
+
+
 # TOPIC covers the most of the key-pose code paths (prompts, per-task weights, the merge);
 # the other six run with -m slow, to keep the default suite's time
 @pytest.mark.parametrize("method", ["topic", *(pytest.param(m, marks=pytest.mark.slow) for m in
-                                               ("finetune", "sprompts", "replay", "ewc", "tsp", "joint"))])
+                                               ("finetune", "sprompts", "replay", "ewc", "tsp", "lora", "packnet", "joint"))])
 def test_every_method_runs_on_key_pose_actions(method, tiny_suite, demo_cache, encoder, tmp_path_factory):
     base = tmp_path_factory.getbasetemp() / "shared_keypose_base"
     out = tmp_path_factory.mktemp(f"keypose-{method}")

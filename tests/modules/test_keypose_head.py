@@ -5,7 +5,13 @@ from tensordict.nn import TensorDictSequential
 
 from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization, make_bc_loss
 from topic_rl.data.buffers import ActionTargets, SessionReplayBuffers, session_demos
-from topic_rl.modules.keypose_head import KeyPoseHead, frame_layout, is_frame_entry, keypose_errors
+from topic_rl.modules.keypose_head import (
+    KeyPoseHead,
+    frame_layout,
+    held_objects,
+    is_frame_entry,
+    keypose_errors,
+)
 from topic_rl.modules.policy import make_policy
 from topic_rl.modules.text import FrozenTextEncoder
 from topic_rl.objectives.keypose import KeyPoseLoss
@@ -34,6 +40,30 @@ def test_frames_are_the_pose_valued_entries():
     # tokens in sorted key order: agent/qpos, extra/goal_pos, obj_pose, tcp_pose, tcp_to_obj_pos
     assert layout.token_index == [1, 2, 3] and layout.num_tokens == 5
     assert not is_frame_entry(("extra", "tcp_to_obj_pos"), 3)
+
+
+def test_held_anchors_allow_only_an_object_the_fingers_hold():
+    tcp = torch.tensor([[0.0, 0.0, 0.1]]).expand(3, 3)
+    objects = torch.tensor([[0.0, 0.0, 0.09], [0.5, 0.0, 0.02]]).expand(3, 2, 3)  # in the hand; far away
+    qpos = torch.zeros(3, 9)
+    qpos[0, -2:] = 0.02  # closed on a 4 cm cube
+    qpos[1, -2:] = 0.0  # closed on nothing (PushCube's pusher)
+    qpos[2, -2:] = 0.04  # open
+    held = held_objects(objects, tcp, qpos)
+    assert held.tolist() == [[True, False], [False, False], [False, False]]
+    # in the head: the anchor pointer gives an object it cannot hold no probability
+    head = KeyPoseHead(width=32, anchors="held")
+    obs = _obs(batch=2)
+    obs["agent", "qpos"][0, -2:] = 0.02  # holding: the object is 28 cm away though
+    obs["extra", "obj_pose"][1, :3] = obs["extra", "tcp_pose"][1, :3]
+    obs["agent", "qpos"][1, -2:] = 0.02  # holding the object at the tcp
+    layout = frame_layout(obs, 32)
+    dist = head.distribution(torch.randn(2, 3 + layout.num_tokens, 32), torch.ones(2, 3 + layout.num_tokens,
+                                                                                    dtype=torch.bool), obs)
+    p = dist["anchor_logp"].exp()[:, 0]  # [B, A]: the tcp, then obj_pose
+    assert p[0, 1] == 0 and p[0, 0] == 1 and 0 < p[1, 1] < 1
+    with pytest.raises(ValueError, match="anchors must be one of"):
+        KeyPoseHead(width=32, anchors="any")
 
 
 def _keypose_policy(suite, encoder, obs):

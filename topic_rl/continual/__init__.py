@@ -3,18 +3,20 @@
 Example:
     >>> from topic_rl.continual import STRATEGIES
     >>> sorted(STRATEGIES)
-    ['ewc', 'finetune', 'joint', 'replay', 'sprompts', 'topic', 'tsp']
+    ['ewc', 'finetune', 'joint', 'lora', 'packnet', 'replay', 'sprompts', 'topic', 'tsp']
 """
 
 from topic_rl.continual.base import Finetune, MixedSource, Strategy
 from topic_rl.continual.ewc import EWC
 from topic_rl.continual.joint import Joint
+from topic_rl.continual.lora import LoRA
+from topic_rl.continual.packnet import PackNet
 from topic_rl.continual.replay import Replay
 from topic_rl.continual.sprompts import SPrompts
 from topic_rl.continual.topic import TOPIC, TSP
 
 STRATEGIES: dict[str, type[Strategy]] = {
-    cls.name: cls for cls in (Finetune, Replay, EWC, SPrompts, TSP, TOPIC, Joint)
+    cls.name: cls for cls in (Finetune, Replay, EWC, SPrompts, TSP, TOPIC, LoRA, PackNet, Joint)
 }
 
 
@@ -25,5 +27,5 @@ def make_strategy(name: str, policy, encoder, **kwargs) -> Strategy:
     return STRATEGIES[name](policy, encoder, **kwargs)
 
 
-__all__ = ["EWC", "Finetune", "Joint", "MixedSource", "Replay", "SPrompts", "STRATEGIES", "Strategy",
+__all__ = ["EWC", "Finetune", "Joint", "LoRA", "MixedSource", "PackNet", "Replay", "SPrompts", "STRATEGIES", "Strategy",
            "TOPIC", "TSP", "make_strategy"]

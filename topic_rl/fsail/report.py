@@ -30,7 +30,7 @@ from pathlib import Path
 
 from hydra.experimental.callback import Callback
 
-METHOD_ORDER = ("finetune", "replay", "ewc", "sprompts", "tsp", "topic", "joint")
+METHOD_ORDER = ("finetune", "replay", "ewc", "sprompts", "lora", "packnet", "tsp", "topic", "joint")
 
 
 def load_results(root: str | Path) -> list[dict]:

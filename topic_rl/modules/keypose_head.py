@@ -68,6 +68,9 @@ OFFSETS = ("choose", "mix")
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
 QPOS = ("agent", "qpos")
 OPEN_WIDTH = 0.07  # Panda: the two finger joints (0-0.04 m each) sum above this when open
+EMPTY_WIDTH = 0.005  # ... and below this when closed on nothing (PushCube's closed pusher)
+HOLD_RADIUS = 0.15  # m: a held object's frame lies this close to the tcp (a peg held at its end: 10 cm)
+ANCHORS = (True, False, "held")
 
 
 def is_frame_entry(key: tuple[str, ...], numel: int) -> bool:
@@ -146,7 +149,9 @@ class KeyPoseHead(ChunkHead):
         max_entry_dim: the state tokenizer's, to locate each frame's token.
         prototypes: M, learned offsets the head mixes.
         hidden: width of the pooled-feature MLP.
-        anchors: let the head move a held object's frame rather than the tcp.
+        anchors: let the head move an object's frame rather than the tcp: ``True`` any
+            object's, ``"held"`` only an object the fingers hold (closed on something, not on
+            nothing, and the object's frame within ``HOLD_RADIUS`` of the tcp), ``False`` never.
         pool: ``"mean"`` | ``"attention"``, as :class:`ChunkHead`.
         offsets: ``"choose"``: one prototype per key pose | ``"mix"``: a convex mixture.
         min_move: ``(metres, radians)``: at inference, a candidate of the first key pose this
@@ -159,6 +164,8 @@ class KeyPoseHead(ChunkHead):
         super().__init__(width, horizon, KEYPOSE_DIM, pool)
         if offsets not in OFFSETS:
             raise ValueError(f"offsets must be one of {OFFSETS}, got {offsets!r}")
+        if not (isinstance(anchors, bool) or anchors == "held"):
+            raise ValueError(f"anchors must be one of {ANCHORS}, got {anchors!r}")
         self.max_entry_dim, self.prototypes, self.anchors = max_entry_dim, prototypes, anchors
         self.offsets, self.min_move = offsets, min_move
         k = horizon
@@ -299,7 +306,16 @@ class KeyPoseHead(ChunkHead):
             a_keys.append(self.anchor_key(tokens[..., obj, :]))
         a_keys = torch.cat(a_keys, -2)
         a_query = self.anchor_query(h).reshape(*batch, k, c)
-        anchor_logp = torch.log_softmax(a_query @ a_keys.transpose(-1, -2) / math.sqrt(c), -1)  # [*B, K, A]
+        a_logits = a_query @ a_keys.transpose(-1, -2) / math.sqrt(c)  # [*B, K, A]
+        qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
+        if obj and self.anchors == "held":
+            # an object can be moved by moving the tcp only while the fingers hold it: a
+            # policy that may anchor on a cube it has not grasped explains "stay where you
+            # are" by the cube's frame and then moves the tcp as if it held the cube
+            held = held_objects(frames[..., obj, :3], tcp[..., :3], qpos)  # [*B, A - 1]
+            held = torch.cat([torch.ones_like(held[..., :1]), held], -1)
+            a_logits = a_logits.masked_fill(~held.unsqueeze(-2), -1e9)
+        anchor_logp = torch.log_softmax(a_logits, -1)
 
         proto_logits = self.proto_logits(h).reshape(*batch, k, self.prototypes)
         if self.offsets == "choose":  # every prototype is a candidate offset: [P, 7]
@@ -319,7 +335,6 @@ class KeyPoseHead(ChunkHead):
         cand = pose_mul(anchor_target.unsqueeze(-4), in_hand[..., None, :, None, None, :])  # [*B, K, A, F1, P, 7]
         # the gripper: the chosen template's ([P]) or, for mixed offsets, the features' ([*B, K])
         gripper = self.proto_gripper if self.offsets == "choose" else self.gripper(h)
-        qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
         return {"candidates": cand, "frame_logp": frame_logp, "anchor_logp": anchor_logp,
                 "offset_logp": offset_logp, "tcp": tcp, "gripper_logit": gripper,
                 "gripper_open": None if qpos is None else qpos[..., -2:].sum(-1) > OPEN_WIDTH,
@@ -357,6 +372,18 @@ class KeyPoseHead(ChunkHead):
         return self.predict(self.distribution(features, mask, observation, names))
 
 
+def held_objects(positions: torch.Tensor, tcp: torch.Tensor, qpos: torch.Tensor | None) -> torch.Tensor:
+    """``[*B, N]``: which of the objects at ``positions [*B, N, 3]`` the Panda's fingers may
+    hold: closed on something (the finger joints ``qpos[..., -2:]`` sum between
+    ``EMPTY_WIDTH`` and ``OPEN_WIDTH``) and within ``HOLD_RADIUS`` of the tcp. Without the
+    finger joints, every object counts."""
+    near = (positions - tcp.unsqueeze(-2)).norm(dim=-1) < HOLD_RADIUS
+    if qpos is None:
+        return torch.ones_like(near)
+    width = qpos[..., -2:].sum(-1, keepdim=True)
+    return near & (width > EMPTY_WIDTH) & (width < OPEN_WIDTH)
+
+
 def joint_logp(dist: dict) -> torch.Tensor:
     """``[*B, K, A, F1, P]``: log-probability of each (anchor, frame, offset) candidate."""
     return (dist["anchor_logp"][..., :, None, None] + dist["frame_logp"][..., None, :, None]
@@ -386,5 +413,6 @@ def keypose_errors(candidates: torch.Tensor, target: torch.Tensor, rot_weight: f
     return dpos + rot_weight * drot
 
 
-__all__ = ["KEYPOSE_TEMPLATE_PARAMS", "KeyPoseHead", "frame_layout", "is_frame_entry", "joint_candidates", "joint_logp",
+__all__ = ["KEYPOSE_TEMPLATE_PARAMS", "KeyPoseHead", "frame_layout", "held_objects", "is_frame_entry",
+           "joint_candidates", "joint_logp",
            "keypose_errors", "pose_distance"]

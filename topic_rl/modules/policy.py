@@ -282,7 +282,9 @@ class PerTaskWeights(TensorDictModuleBase):
         if len(tasks) == 1:  # the usual case: an evaluation batch is one task's envs
             with self.weights[tasks[0]].to_module(self.root):
                 out = self.policy(td.clone(False))
-            return td.update(out.select(*self.out_keys))
+            td.set(self.action_key, out.get(self.action_key))
+            td.set(self.task_key, task)  # also where the policy itself does not write it
+            return td
         action = None
         for t in tasks:
             sel = task == t

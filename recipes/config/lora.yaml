@@ -1,0 +1,5 @@
+# python recipes/lora.py suite=mini shots=1 seed=0
+defaults:
+  - fsail
+  - override method: lora
+  - _self_

@@ -47,6 +47,7 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        positions=cfg.policy.get("positions", "world"),
                        action=action, keypose_prototypes=cfg.policy.get("keypose_prototypes", 64),
                        keypose_anchors=cfg.policy.get("keypose_anchors", True),
+                       keypose_templates=cfg.policy.get("keypose_templates", "all"),
                        keypose_offsets=cfg.policy.get("keypose_offsets", "mix"),
                        keypose_min_move=_min_move(cfg.policy.get("keypose_min_move")))
 

@@ -20,7 +20,8 @@ def encoder():
 def _strategy(suite, encoder, **options):
     torch.manual_seed(0)
     policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=1, width=32, depth=1,
-                         action="keypose", positions="tcp", keypose_offsets="choose")
+                         action="keypose", positions="tcp", keypose_offsets="choose", keypose_anchors="held",
+                         keypose_templates="seeded")
     return make_strategy("packnet", policy, encoder, base=BCConfig(steps=20, batch_size=32, progress=False),
                          session=BCConfig(steps=20, batch_size=16, warmup_steps=5, progress=False), **options)
 

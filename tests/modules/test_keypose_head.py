@@ -66,6 +66,22 @@ def test_held_anchors_allow_only_an_object_the_fingers_hold():
         KeyPoseHead(width=32, anchors="any")
 
 
+def test_seeded_templates_only_leave_unseeded_ones_no_probability():
+    obs = _obs(batch=2)
+    layout = frame_layout(obs, 32)
+    features = torch.randn(2, 3 + layout.num_tokens, 32)
+    mask = torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool)
+    for templates in ("seeded", "all"):
+        head = KeyPoseHead(width=32, prototypes=8, offsets="choose", templates=templates)
+        p = head.distribution(features, mask, obs)["offset_logp"].exp()
+        assert (p > 0).all()  # nothing seeded yet: every prototype is a candidate
+        head.template_used[:3] = True
+        p = head.distribution(features, mask, obs)["offset_logp"].exp()[..., 3:]
+        assert (p == 0).all() if templates == "seeded" else (p > 0).all()
+    with pytest.raises(ValueError, match="templates must be one of"):
+        KeyPoseHead(width=32, templates="some")
+
+
 def _keypose_policy(suite, encoder, obs):
     torch.manual_seed(0)
     entries = [("agent", "qpos"), ("extra", "tcp_pose"), ("extra", "obj_pose"), ("extra", "goal_pos"),

@@ -36,6 +36,7 @@ Example:
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 
 import torch
 from tensordict import TensorDict
@@ -50,6 +51,7 @@ from topic_rl.modules.policy import (
     action_head,
     instructions_of,
     policy_encoder,
+    template_state,
     weights_of,
 )
 from topic_rl.modules.tsp import InstructionTaskLookup, observation_signature
@@ -82,15 +84,20 @@ class LoRA(Strategy):
         targets: which linear layers get adapters: ``"mvte+head"`` | ``"head"`` | ``"all"``.
         dropout: dropout on the adapters' input while training.
         train_templates: train the key-pose templates seeded for the task with its adapters.
+        lr: the adapters' learning rate (``None``: the session's); adapters that start at
+            ``B = 0`` move little at a full fine-tuning rate (BENCHMARKS.md, "lora and packnet").
         lookup_margin: as TSP's (picks closer than this are counted ambiguous; 0: off).
     """
 
     name = "lora"
 
     def __init__(self, policy, encoder, *, rank: int = 8, alpha: float = 16.0, targets: str = "mvte+head",
-                 dropout: float = 0.0, train_templates: bool = True, lookup_margin: float = 0.0, **kwargs):
+                 dropout: float = 0.0, train_templates: bool = True, lr: float | None = None,
+                 lookup_margin: float = 0.0, **kwargs):
         super().__init__(policy, encoder, **kwargs)
-        require_positive(rank=rank, alpha=alpha)
+        require_positive(rank=rank, alpha=alpha, lr=lr)
+        if lr is not None:
+            self.session_cfg = replace(self.session_cfg, lr=float(lr))
         if not 0 <= dropout < 1:
             raise ValueError(f"method.options.dropout must be in [0, 1), got {dropout}")
         self.rank, self.alpha, self.targets, self.dropout = int(rank), float(alpha), targets, float(dropout)
@@ -100,8 +107,9 @@ class LoRA(Strategy):
             raise ValueError(f"method.options.targets={targets!r}: this policy has no linear layer there")
         head_params = {f"module.{len(policy.module) - 1}.module.{n}" for n in KEYPOSE_TEMPLATE_PARAMS}
         self.template_names = sorted(n for n, _ in policy.named_parameters() if n in head_params)
-        # what one task's weights hold: every targeted weight, and the head's templates
-        self.weight_names = [f"{m}.weight" for m in self.target_modules] + self.template_names
+        # what one task's weights hold: every targeted weight, and the head's templates with
+        # which of them are seeded (later sessions seed more in the shared head)
+        self.weight_names = [f"{m}.weight" for m in self.target_modules]
         self.lookup = InstructionTaskLookup(instructions_of(policy), encoder, out_key=TASK_KEY, margin=lookup_margin)
         self.slots: dict[str, int] = {}
         self.task_weights: list[TensorDict] = []  # per lookup slot
@@ -131,10 +139,14 @@ class LoRA(Strategy):
                 params.append(model.get_parameter(name).requires_grad_(True))
         return model, params
 
+    def _weights(self) -> TensorDict:
+        """The frozen policy's targeted weights and its templates, as they are now."""
+        return weights_of(self.policy, self.weight_names).update(template_state(self.policy))
+
     @torch.no_grad()
     def _folded(self, model: nn.Module) -> TensorDict:
         """The task's weights: each target's ``W + delta`` and the templates, as trained."""
-        out = weights_of(self.policy, self.weight_names).flatten_keys(".")
+        out = self._weights().flatten_keys(".")
         for name in self.target_modules:
             layer = model.get_submodule(name)
             out[f"{name}.weight"] = out[f"{name}.weight"] + layer.get_delta_weight("default").to(out[f"{name}.weight"])
@@ -169,7 +181,7 @@ class LoRA(Strategy):
         if session.index == 0:
             for p in self.policy.parameters():
                 p.requires_grad_(False)
-            base = weights_of(self.policy, self.weight_names)
+            base = self._weights()
             for task in session.new_tasks:  # every base task acts with the base policy itself
                 self._register(task, session.partition.task_buffer(task.name)[:])
                 self.task_weights.append(base)
@@ -208,6 +220,7 @@ class LoRA(Strategy):
 
     def describe(self) -> dict:
         out = {**super().describe(), "rank": self.rank, "alpha": self.alpha, "targets": self.targets,
+               "lr": self.session_cfg.lr,
                "dropout": self.dropout, "train_templates": self.train_templates,
                "target_modules": len(self.target_modules),
                "adapter_params_per_task": lora_param_count(self.policy, self.target_modules, self.rank)}

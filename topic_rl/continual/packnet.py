@@ -41,7 +41,7 @@ from torch import nn
 from topic_rl.continual.base import Strategy, require_positive
 from topic_rl.continual.trainer import BCTrainer
 from topic_rl.modules.keypose_head import KEYPOSE_TEMPLATE_PARAMS
-from topic_rl.modules.policy import PerTaskWeights, action_head, instructions_of, weights_of
+from topic_rl.modules.policy import PerTaskWeights, action_head, instructions_of, template_state
 from topic_rl.modules.tsp import InstructionTaskLookup, observation_signature
 
 TASK_KEY = "task_index"
@@ -61,6 +61,8 @@ class PackNet(Strategy):
     Args:
         prune_fraction: share of the elements a session trained that it frees again.
         retrain_steps: BC steps after pruning (``None``: a quarter of the session's steps).
+        lr: the incremental sessions' learning rate (``None``: the session's); the free
+            elements start at 0.
         lookup_margin: as TSP's (picks closer than this are counted ambiguous; 0: off).
     """
 
@@ -68,8 +70,11 @@ class PackNet(Strategy):
     shares_base_eval = False  # session 0 ends pruned and retrained: not the plain base policy
 
     def __init__(self, policy, encoder, *, prune_fraction: float = 0.5, retrain_steps: int | None = None,
-                 lookup_margin: float = 0.0, **kwargs):
+                 lr: float | None = None, lookup_margin: float = 0.0, **kwargs):
         super().__init__(policy, encoder, **kwargs)
+        require_positive(lr=lr)
+        if lr is not None:
+            self.session_cfg = replace(self.session_cfg, lr=float(lr))
         if not 0 < prune_fraction < 1:
             raise ValueError(f"method.options.prune_fraction must be in (0, 1), got {prune_fraction}")
         require_positive(retrain_steps=retrain_steps)
@@ -133,13 +138,15 @@ class PackNet(Strategy):
         params = dict(self.policy.named_parameters())
         for name in self.names:
             trained = self.owner[name] == FREE
-            values = params[name][trained].abs()
+            where = trained.flatten().nonzero().flatten()
+            values = params[name].flatten()[where].abs()
             keep = values.numel() - int(round(self.prune_fraction * values.numel()))
             if keep <= 0:
                 continue
-            # the keep-th largest magnitude; ties at it are kept (deterministic)
-            threshold = values.kthvalue(values.numel() - keep + 1).values if keep < values.numel() else values.min()
-            kept = trained & (params[name].abs() >= threshold)
+            # exactly `keep` elements (ties broken by topk's order: untrained zeros are many)
+            kept = torch.zeros_like(trained).flatten()
+            kept[where[values.topk(keep).indices]] = True
+            kept = kept.reshape(trained.shape)
             self.owner[name][kept] = index
             params[name][trained & ~kept] = 0.0
 
@@ -164,7 +171,7 @@ class PackNet(Strategy):
         cfg = self.base_cfg if session.index == 0 else self.session_cfg
         steps = self.retrain_steps or max(1, cfg.steps // 4)
         self._train(session, steps, owned_now=True, log="retrain")
-        self.templates.append(weights_of(self.policy, self.template_names))
+        self.templates.append(template_state(self.policy))
         for task in session.new_tasks:
             seen = session.partition.task_buffer(task.name)[:]
             slot = len(self.slots)
@@ -222,6 +229,7 @@ class PackNet(Strategy):
 
     def describe(self) -> dict:
         out = {**super().describe(), "prune_fraction": self.prune_fraction, "retrain_steps": self.retrain_steps,
+               "lr": self.session_cfg.lr,
                "weight_matrices": len(self.names)}
         if self.lookup.margin:
             out["lookup_margin"] = self.lookup.margin

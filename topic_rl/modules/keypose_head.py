@@ -70,7 +70,7 @@ QPOS = ("agent", "qpos")
 OPEN_WIDTH = 0.07  # Panda: the two finger joints (0-0.04 m each) sum above this when open
 EMPTY_WIDTH = 0.005  # ... and below this when closed on nothing (PushCube's closed pusher)
 HOLD_RADIUS = 0.15  # m: a held object's frame lies this close to the tcp (a peg held at its end: 10 cm)
-ANCHORS = (True, False, "held")
+TEMPLATES = ("all", "seeded")
 
 
 def is_frame_entry(key: tuple[str, ...], numel: int) -> bool:
@@ -156,16 +156,22 @@ class KeyPoseHead(ChunkHead):
         offsets: ``"choose"``: one prototype per key pose | ``"mix"``: a convex mixture.
         min_move: ``(metres, radians)``: at inference, a candidate of the first key pose this
             close to the current tcp pose is passed over (``None``: never).
+        templates: with chosen offsets, which templates are candidates: ``"seeded"`` only
+            those seeded from demos so far (``template_used``), ``"all"`` every prototype,
+            the unseeded ones at their random start too.
     """
 
     def __init__(self, width: int, horizon: int = 1, max_entry_dim: int = 32, prototypes: int = 64,
                  hidden: int = 256, anchors: bool = True, pool: str = "mean", offsets: str = "mix",
-                 min_move: tuple[float, float] | None = None):
+                 min_move: tuple[float, float] | None = None, templates: str = "all"):
         super().__init__(width, horizon, KEYPOSE_DIM, pool)
         if offsets not in OFFSETS:
             raise ValueError(f"offsets must be one of {OFFSETS}, got {offsets!r}")
         if not (isinstance(anchors, bool) or anchors == "held"):
-            raise ValueError(f"anchors must be one of {ANCHORS}, got {anchors!r}")
+            raise ValueError(f"anchors must be one of (True, False, 'held'), got {anchors!r}")
+        if templates not in TEMPLATES:
+            raise ValueError(f"templates must be one of {TEMPLATES}, got {templates!r}")
+        self.templates = templates
         self.max_entry_dim, self.prototypes, self.anchors = max_entry_dim, prototypes, anchors
         self.offsets, self.min_move = offsets, min_move
         k = horizon
@@ -320,6 +326,12 @@ class KeyPoseHead(ChunkHead):
         proto_logits = self.proto_logits(h).reshape(*batch, k, self.prototypes)
         if self.offsets == "choose":  # every prototype is a candidate offset: [P, 7]
             offset = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
+            if self.templates == "seeded" and self.template_used.any():
+                # an unseeded template is no phase of any demo: left a candidate, it starts
+                # at the identity rotation, is trained as a spare expert by the base session
+                # (which a later session's seeding then overwrites) and is picked with a
+                # frame that fits another template
+                proto_logits = proto_logits.masked_fill(~self.template_used, -1e9)
             offset_logp = torch.log_softmax(proto_logits, -1)  # [*B, K, P]
             # F * O for every (frame, prototype), the same for each of the K key poses
             anchor_target = pose_mul(ref[..., :, None, :], offset).unsqueeze(-4)  # [*B, 1, F1, P, 7]

@@ -28,7 +28,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 
 from topic_rl.modules.heads import HEADS, ChunkActionHead, ChunkHead, DiffusionChunkHead
-from topic_rl.modules.keypose_head import KeyPoseHead, refuse_cameras
+from topic_rl.modules.keypose_head import KEYPOSE_TEMPLATE_PARAMS, KeyPoseHead, refuse_cameras
 from topic_rl.modules.text import FrozenTextEncoder, InstructionTable
 from topic_rl.modules.tokenizers import LanguageProjection, RGBDTokenizer, StateDictTokenizer
 from topic_rl.modules.transformer import MultiViewTransformer
@@ -61,9 +61,10 @@ def make_policy(
     positions: str = "world",
     action: str = "dense",
     keypose_prototypes: int = 64,
-    keypose_anchors: bool = True,
+    keypose_anchors: bool | str = True,
     keypose_offsets: str = "mix",
     keypose_min_move: tuple[float, float] | None = None,
+    keypose_templates: str = "all",
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -83,8 +84,9 @@ def make_policy(
     ``action_chunk`` is then the next ``horizon`` key poses ``[*B, K, 8]`` (tcp world pose and
     gripper, executed by :class:`~topic_rl.envs.keypose_env.KeyPoseEnv`), each relative to a
     frame of the observation (``keypose_prototypes`` learned offsets, ``keypose_anchors``:
-    may move a held object's frame, ``keypose_offsets`` and ``keypose_min_move``: the head's
-    ``offsets`` and ``min_move``); ``head`` and the diffusion settings are then unused.
+    may move a held object's frame, ``keypose_offsets``, ``keypose_min_move`` and
+    ``keypose_templates``: the head's ``offsets``, ``min_move`` and ``templates``); ``head``
+    and the diffusion settings are then unused.
     ``"dense"`` (the baseline) predicts ``horizon`` control actions."""
     if action not in ACTION_SPACES:
         raise ValueError(f"policy action must be one of {ACTION_SPACES}, got {action!r}")
@@ -120,18 +122,19 @@ def make_policy(
         # the head last: the modules before it draw their initial weights as they always did
         _head_module(action, head, width, horizon, action_dim, head_pool, diffusion_steps,
                      diffusion_sample_steps, max_entry_dim, keypose_prototypes, keypose_anchors,
-                     keypose_offsets, keypose_min_move),
+                     keypose_offsets, keypose_min_move, keypose_templates),
     )
 
 
 def _head_module(action: str, head: str, width: int, horizon: int, action_dim: int, pool: str,
                  diffusion_steps: int, diffusion_sample_steps: int, max_entry_dim: int,
-                 prototypes: int, anchors: bool, offsets: str = "mix",
-                 min_move: tuple[float, float] | None = None) -> TensorDictModule:
+                 prototypes: int, anchors: bool | str, offsets: str = "mix",
+                 min_move: tuple[float, float] | None = None, templates: str = "all") -> TensorDictModule:
     features = [("features", "x"), ("features", "mask")]
     if action == "keypose":
         return TensorDictModule(KeyPoseHead(width, horizon, max_entry_dim, prototypes, anchors=anchors,
-                                            pool=pool, offsets=offsets, min_move=min_move),
+                                            pool=pool, offsets=offsets, min_move=min_move,
+                                            templates=templates),
                                 in_keys=features + ["observation", ("obs_tokens", "names")],
                                 out_keys=[ACTION_KEY])
     return TensorDictModule(_make_head(head, width, horizon, action_dim, pool, diffusion_steps,
@@ -226,6 +229,16 @@ def weights_of(module: nn.Module, names: Iterable[str] | None = None) -> TensorD
     if names is not None:
         params = {n: params[n] for n in names}
     return TensorDict({k: p.detach().clone() for k, p in params.items()}, []).unflatten_keys(".")
+
+
+def template_state(policy: TensorDictSequential) -> TensorDict:
+    """A detached copy of the key-pose head's templates (``KEYPOSE_TEMPLATE_PARAMS``) and of
+    which of them are seeded (``template_used``), keyed as in ``policy``: what a task acts with
+    besides its weights where later sessions seed more templates (empty for other heads)."""
+    prefix = f"module.{len(policy.module) - 1}.module."
+    named = {**dict(policy.named_parameters()), **dict(policy.named_buffers())}
+    keep = {prefix + n for n in (*KEYPOSE_TEMPLATE_PARAMS, "template_used")}
+    return TensorDict({n: v.detach().clone() for n, v in named.items() if n in keep}, []).unflatten_keys(".")
 
 
 @torch.no_grad()

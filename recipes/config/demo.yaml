@@ -3,6 +3,8 @@
 # session (as good as 4x the samples on mini's 10 evaluation episodes), short sessions, 5
 # evaluation episodes per task (+-20 points per task), two jobs at a time. Both shot counts:
 #   make demo ARGS="shots=1,5"          (about twice the grid's time)
+# The paper's seven methods; LIBERO's lora and packnet too (a few minutes more):
+#   make demo ARGS="method=finetune,replay,ewc,sprompts,lora,packnet,tsp,topic,joint"
 # The full settings are the grid's defaults (grid.yaml):
 #   python recipes/grid.py --config-name demo
 defaults:
@@ -24,4 +26,5 @@ out_root: outputs/demo/${suite}
 hydra:
   sweeper:
     params:
+      method: finetune,replay,ewc,sprompts,tsp,topic,joint
       shots: "5"

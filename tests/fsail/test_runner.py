@@ -213,7 +213,9 @@ def test_checkpoints_and_the_base_evaluation_match_by_suite_content_not_path(tin
     assert not fingerprints_match({**legacy, "suite": str(copy.with_name("other.yaml"))}, current, tiny_suite_path)
 
 
-@pytest.mark.parametrize("method, options", [("lora", {"rank": 4}), ("packnet", {"retrain_steps": 5})])
+# packnet's own state round trip is in tests/continual/test_packnet.py; its run-level resume is slow
+@pytest.mark.parametrize("method, options", [("lora", {"rank": 4}),
+                                             pytest.param("packnet", {"retrain_steps": 5}, marks=pytest.mark.slow)])
 def test_adapter_methods_resume_after_kill_between_sessions_with_identical_matrix(method, options, tiny_suite,
                                                                                   demo_cache, encoder, tmp_path):
     full = _run(method, tiny_suite, demo_cache, encoder, tmp_path / "full", action="keypose", **options)

@@ -48,7 +48,7 @@ def load_run(run: Path):
     from topic_rl.modules.text import FrozenTextEncoder
 
     sys.path.insert(0, str(REPO / "recipes"))
-    from utils import bc_config, make_cfg_policy, make_suite
+    from utils import bc_config, make_cfg_policy, make_suite, make_targets
 
     results, ckpt = run / "results.json", run / "checkpoint.pt"
     for path in (results, ckpt):
@@ -64,8 +64,10 @@ def load_run(run: Path):
                              session=bc_config(cfg.session), logger=None,
                              **OmegaConf.to_container(cfg.method.options, resolve=True))
     strategy.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False)["strategy"])
-    stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=cfg.policy.horizon,
-                         memory_per_task=strategy.memory_per_task, access=strategy.access)
+    # the run's own targets (key poses or dense chunks) and wordings, as recipes/fsail.py builds them
+    stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=make_targets(cfg),
+                         memory_per_task=strategy.memory_per_task, access=strategy.access,
+                         wordings=cfg.get("wordings", "instruction"))
     return strategy, stream
 
 

@@ -264,6 +264,33 @@ def test_bench_stage2_losses_cover_the_shared_merged_head_and_leave_prompts_unto
     assert all(torch.equal(a, b) for a, b in zip(prompts, strategy.prompts.table.slots))
 
 
+def test_bench_merge_places_the_merge_on_the_line_from_the_base_head_and_leaves_the_run_untouched(
+        tiny_suite, demo_cache, encoder):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "bench_merge.py"
+    spec = importlib.util.spec_from_file_location("bench_merge", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    strategy = _strategy("topic", tiny_suite, encoder, stage2_steps=10)
+    for _ in _sessions(strategy, tiny_suite, demo_cache):
+        pass
+    obs = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache).session(1).partition.sample(8)
+    obs = obs.tensordicts[0]
+    before = strategy.eval_policy()(obs.clone())["action_chunk"]
+    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache)  # as the tool opens it
+    losses = bench.merge_losses(strategy, stream, batches=1, batch_size=32, refit_steps=10, refit_lr=1e-2)
+    row = losses["PickCube"]  # the incremental task
+    assert row["share_0.0"] == pytest.approx(row["prompts"], rel=1e-4)  # the line starts at W_base
+    assert row["share_1.0"] == pytest.approx(row["own"], rel=1e-4)      # and ends at W_j
+    assert row["own"] < row["prompts"]  # the session trained its head
+    assert row["refit"] < row["merged"]  # prompts fitted to the merge lower its loss
+    # the run itself is unchanged: same policy, same prompts
+    assert torch.equal(strategy.eval_policy()(obs.clone())["action_chunk"], before)
+
+
 @pytest.mark.parametrize("method, options, message", [
     ("sprompts", {"keys_per_session": 0}, "method.options.keys_per_session must be positive"),
     ("ewc", {"fisher_batches": 0}, "method.options.fisher_batches must be positive"),

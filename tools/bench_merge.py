@@ -1,0 +1,127 @@
+"""What TOPIC's CES merge leaves of a new task, in BC loss on that task's own shots.
+
+Loads a finished (or checkpointed) ``topic`` run folder of ``recipes/fsail.py`` (its
+``results.json`` and ``checkpoint.pt``, as ``tools/bench_stage2.py`` does) and, for every
+incremental task the checkpoint has seen, evaluates the BC loss (the training loss; eval
+mode) on fixed batches of the task's session samples under:
+
+- ``plain``: ``W_base`` without prompts; ``prompts``: ``W_base`` with the task's prompts;
+- ``own``: the task's prompts with its own trained head ``W_j`` (what the merge is fed);
+- ``merged``: the task's prompts with the merge ``W_hat_j`` of its own session (the head it
+  is served with in that session); ``latest``: with the head every seen task acts with at the
+  checkpoint (the paper's shared head: the newest merge; absent with ``task_heads``);
+- ``share_<a>``: the task's prompts with ``W_base + a (W_j - W_base)``, the straight line
+  from the base head to its own (``a`` = 0, 0.2, ... 1): how much of ``W_j``'s change the
+  task needs. The paper's merge gives ``W_j`` a ``lambda1`` share;
+- ``refit`` (``--refit-steps N``): the task's prompts re-trained for N BC steps on its shots
+  against the frozen merge (R and every head untouched; on a copy, the run is not changed):
+  how far prompts alone carry the task through the merged head.
+
+Last line: JSON with the per-task losses and the mean ``merged / own`` ratio.
+
+    python tools/bench_merge.py outputs/demo/mini/topic/5shot/seed0 [--batches 4] [--refit-steps 150 --refit-lr 3e-3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+import topic_rl  # noqa: F401  (Vulkan before sapien)
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_stage2 import load_run  # noqa: E402
+
+SHARES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+
+
+def merge_losses(strategy, stream, batches: int = 4, batch_size: int = 256, refit_steps: int = 0,
+                 refit_lr: float | None = None) -> dict[str, dict[str, float]]:
+    """Per incremental task seen: its BC losses under the heads of the module docstring."""
+    from topic_rl.continual.trainer import BCTrainer, batch_bc_loss, make_bc_loss
+    from topic_rl.data.buffers import SessionPartition
+    from topic_rl.modules.policy import assign_weights
+
+    if strategy.name != "topic":
+        raise SystemExit(f"a {strategy.name} run: the merge exists only in topic runs")
+    policy, module = strategy.policy.eval(), strategy._task_policy().eval()
+    out = {}
+    for index in range(1, strategy.sessions_done):
+        session = stream.session(index)
+        for task in session.new_tasks:
+            slot = strategy.slots[task.name]
+            view = SessionPartition(index, {task.name: session.partition.task_buffer(task.name)})
+            torch.manual_seed(slot)
+            data = [view.sample(batch_size) for _ in range(batches)]
+
+            @torch.no_grad()
+            def loss(m, data=data) -> float:
+                return sum(batch_bc_loss(make_bc_loss(m), b).item() for b in data) / len(data)
+
+            base, own, merged = strategy.w_base, strategy.graph.weights[slot], strategy.slot_weights[slot]
+            row = {}
+            with base.to_module(policy):
+                row["plain"], row["prompts"] = loss(policy), loss(module)
+            with own.to_module(policy):
+                row["own"] = loss(module)
+            with merged.to_module(policy):
+                row["merged"] = loss(module)
+            if not strategy.task_heads:
+                with strategy.current.to_module(policy):
+                    row["latest"] = loss(module)
+            for a in SHARES:
+                with (base + a * (own - base)).to_module(policy):
+                    row[f"share_{a:.1f}"] = loss(module)
+            if refit_steps:
+                params = strategy.prompts.task_parameters(slot)
+                kept = [p.detach().clone() for p in params]
+                saved = {n: p.detach().clone() for n, p in policy.named_parameters()}
+                assign_weights(policy, merged)
+                for p in policy.parameters():
+                    p.requires_grad_(False)
+                for p in params:
+                    p.requires_grad_(True)
+                cfg = replace(strategy.session_cfg, steps=refit_steps, progress=False,
+                              warmup_steps=min(strategy.session_cfg.warmup_steps, refit_steps // 5),
+                              lr=refit_lr or strategy.session_cfg.lr)
+                torch.manual_seed(0)
+                BCTrainer(module.train(), cfg, params=params).fit(view)
+                row["refit"] = loss(module.eval())
+                with torch.no_grad():  # the run's own prompts and policy back
+                    for p, value in zip(params, kept):
+                        p.copy_(value)
+                    for n, p in policy.named_parameters():
+                        p.copy_(saved[n])
+            out[task.name] = {k: round(v, 4) for k, v in row.items()}
+            print(f"{task.name:18s} " + "  ".join(f"{k} {v:.3f}" for k, v in out[task.name].items()), flush=True)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", type=Path, help="a topic run folder of recipes/fsail.py")
+    parser.add_argument("--batches", type=int, default=4, help="batches of 256 per task")
+    parser.add_argument("--refit-steps", type=int, default=0, help="re-train the prompts against the merge")
+    parser.add_argument("--refit-lr", type=float, default=None, help="their lr (default: the session's)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    strategy, stream = load_run(args.run)
+    if strategy.sessions_done < 2:
+        raise SystemExit(f"{args.run}: its checkpoint has no incremental session yet")
+    losses = merge_losses(strategy, stream, args.batches, refit_steps=args.refit_steps, refit_lr=args.refit_lr)
+    ratio = sum(r["merged"] / r["own"] for r in losses.values()) / len(losses)
+    out = {"run": str(args.run), "describe": strategy.describe(), "losses": losses,
+           "merged_over_own": round(ratio, 3)}
+    if args.refit_steps:
+        out.update(refit_steps=args.refit_steps, refit_lr=args.refit_lr or strategy.session_cfg.lr,
+                   refit_over_own=round(sum(r["refit"] / r["own"] for r in losses.values()) / len(losses), 3))
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

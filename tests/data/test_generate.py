@@ -1,4 +1,5 @@
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -121,3 +122,53 @@ def test_cli_bad_suite(tmp_path, capsys):
     bad.write_text("name: s\ntasks: 3\n")
     assert gen.main(["--suite", str(bad)]) == 2
     assert f"{bad}: tasks: expected" in capsys.readouterr().err
+
+
+def _children(pid: int) -> set[int]:
+    """Every live descendant of ``pid`` (from /proc)."""
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != "Z":
+            parents[int(stat.parent.name)] = int(fields[1])
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, parent in parents.items() if parent in frontier} - out
+        out |= frontier
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads processes from /proc")
+def test_killed_generation_leaves_no_worker_generating(tmp_path, tiny_suite_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = Path(__file__).resolve().parents[2] / "tools" / "make_demos.py"
+    proc = subprocess.Popen([sys.executable, str(script), "--suite", str(tiny_suite_path), "--cache",
+                             str(tmp_path), "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    workers: set[int] = set()
+    while len(workers) < 3 and time.time() < deadline:  # the queue's manager and two task workers
+        time.sleep(0.5)
+        workers = _children(proc.pid)
+        assert proc.poll() is None, proc.stderr.read().decode()
+    assert len(workers) >= 3, "the generation never started its workers"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    deadline = time.time() + 30
+    while any(_alive(p) for p in workers) and time.time() < deadline:
+        time.sleep(0.5)
+    assert not any(_alive(p) for p in workers), "a worker outlived the killed generation"

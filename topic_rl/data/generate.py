@@ -28,6 +28,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -436,27 +437,45 @@ def generate_suite(suite, root: Path | None = None, workers: int = 2, tasks=None
                 futures = {pool.submit(_worker, t, root, queue, library_log_path(root)): t
                            for t in pending}
                 remaining = set(futures)
-                while remaining:
-                    while not queue.empty():
-                        name, n = queue.get()
-                        bar.update(n)
-                        bar.set_postfix_str(name)
-                    finished = [f for f in remaining if f.done()]
-                    for f in finished:
-                        remaining.discard(f)
-                        t = futures[f]
-                        try:
-                            reports[t.name] = f.result()
-                        except Exception as err:  # noqa: BLE001 - report every task's failure
-                            errors.append(f"{t.name}: {err}")
-                    if remaining:
-                        time.sleep(0.2)
+                try:
+                    _collect(remaining, futures, queue, bar, reports, errors)
+                except BaseException:  # interrupted (Ctrl-C, SIGTERM): no worker may go on generating
+                    _terminate_workers(pool)
+                    raise
                 while not queue.empty():
                     bar.update(queue.get()[1])
             bar.close()
     if errors:
         raise DemoGenerationError("demo generation failed for:\n  " + "\n  ".join(errors))
     return [reports[t.name] for t in todo]
+
+
+def _collect(remaining, futures, queue, bar, reports, errors) -> None:
+    """Follow the workers' progress until every task's future is done."""
+    while remaining:
+        while not queue.empty():
+            name, n = queue.get()
+            bar.update(n)
+            bar.set_postfix_str(name)
+        finished = [f for f in remaining if f.done()]
+        for f in finished:
+            remaining.discard(f)
+            t = futures[f]
+            try:
+                reports[t.name] = f.result()
+            except Exception as err:  # noqa: BLE001 - report every task's failure
+                errors.append(f"{t.name}: {err}")
+        if remaining:
+            time.sleep(0.2)
+
+
+def _terminate_workers(pool: ProcessPoolExecutor) -> None:
+    """Stop ``pool``'s worker processes now: ``shutdown`` alone waits for the running tasks,
+    and a worker whose parent was killed would go on generating (and taking a core) unseen.
+    What a stopped worker had not finished is not in the cache: the next run makes it."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        proc.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def format_reports(reports: list[TaskReport]) -> str:
@@ -480,6 +499,8 @@ def main(argv=None) -> int:
 
     from topic_rl.envs.suite import SuiteError, load_suite
 
+    # a kill (SIGTERM) unwinds like Ctrl-C, so that generate_suite stops its workers too
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     try:
         suite = load_suite(args.suite)
         t0 = time.time()
@@ -487,6 +508,8 @@ def main(argv=None) -> int:
     except (SuiteError, FileNotFoundError, KeyError, DemoCacheError, DemoGenerationError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(format_reports(reports))
     print(f"total: {sum(r.kept for r in reports)} demos, {time.time() - t0:.1f} s wall; cache "
           f"{(args.cache or cache_root()) / 'demos'}; library messages in {library_log_path(args.cache)}")

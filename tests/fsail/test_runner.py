@@ -128,7 +128,10 @@ def test_replay_resumes_after_a_kill_past_the_first_incremental_session(tiny_sui
         _run("replay", suite, demo_cache, encoder, tmp_path / "killed")
 
 
-@pytest.mark.parametrize("method", ["replay", "ewc", "sprompts", "tsp", "topic", "joint"])
+# tsp's code path is topic's less the merge, replay and joint are data-side (their sources are
+# tested in tests/continual): they run with -m slow, to keep the default suite's time
+@pytest.mark.parametrize("method", ["ewc", "sprompts", "topic",
+                                    *(pytest.param(m, marks=pytest.mark.slow) for m in ("replay", "tsp", "joint"))])
 def test_every_method_runs_and_shares_the_base_session(method, tiny_suite, demo_cache, encoder, tmp_path_factory):
     base = tmp_path_factory.getbasetemp() / "shared_base"
     out = tmp_path_factory.mktemp(method)
@@ -158,6 +161,7 @@ def test_every_method_runs_and_shares_the_base_session(method, tiny_suite, demo_
         assert saved["lookup_accuracy"] is None
 
 
+@pytest.mark.slow  # a diagnostic tool's path (30 s), not the benchmark's
 def test_shot_seed_diagnostic_rolls_out_each_new_task_from_its_own_shots(tiny_suite, demo_cache, encoder, tmp_path):
     part = _run("finetune", tiny_suite, demo_cache, encoder, tmp_path, stop_after=0, shot_seed_episodes=1)
     assert part["shot_seed_success"] is None  # none after the base session

@@ -95,6 +95,7 @@ def test_reset_seeds_are_used_in_order():
         env.reset()
 
 
+@pytest.mark.slow  # two env processes (20 s): -m slow, for the default suite's time
 def test_parallel_env_runs_on_two_processes(tiny_suite):
     from topic_rl.envs import make_parallel_env
 

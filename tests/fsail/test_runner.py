@@ -68,6 +68,7 @@ def test_resume_after_kill_between_sessions_gives_identical_matrix(tiny_suite, d
     assert bad.stat().st_size == 1000
 
 
+@pytest.mark.slow  # a full run (20 s): -m slow, for the default suite's time
 def test_base_threads_apply_while_the_base_session_trains_and_are_restored(tiny_suite, demo_cache, encoder,
                                                                          tmp_path, monkeypatch):
     import os

@@ -22,6 +22,7 @@ def _grid(out, tiny_suite_path, demo_cache, *overrides):
     return proc
 
 
+@pytest.mark.slow  # two worker processes end to end (40 s): -m slow, for the default suite's time
 def test_grid_runs_methods_on_local_workers_and_writes_the_report(tmp_path, tiny_suite_path, demo_cache):
     """Two jobs at once (the joblib launcher, hydra/launcher=local): the first to take the base
     session's lock trains it, the other waits and loads it."""

@@ -149,7 +149,6 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads processes from /proc")
 def test_killed_generation_leaves_no_worker_generating(tmp_path, tiny_suite_path):
     import signal
     import subprocess

@@ -1,4 +1,4 @@
-"""How a base-session checkpoint's success depends on the way its action chunks are executed.
+"""How a base-session checkpoint's success depends on the way its actions are executed.
 
 The policy predicts ``H`` actions per query. The recipes execute them with ACT's temporal
 ensemble (queried every step, ``ensemble_decay`` m weighting the predictions for the step by
@@ -11,6 +11,7 @@ success per scheme and task.
 
     python tools/bench_exec_scheme.py outputs/base/fsail15/h16_s8000 \
         --tasks PickCube PegInsertionSide --episodes 20 --schemes ens:0.01 ens:-0.2 rh:1 rh:4
+    python tools/bench_exec_scheme.py outputs/base/fsail15/seed0 --schemes kp kp:refine_held=3
 
 A diffusion head's DDIM steps per query can be set with ``--sample-steps``.
 """
@@ -31,16 +32,36 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 
 def parse_scheme(text: str) -> dict:
-    """``ens:<m>`` (temporal ensemble with decay m) or ``rh:<k>`` (k actions per query)."""
+    """``ens:<m>`` (temporal ensemble with decay m), ``rh:<k>`` (k actions per query), or, for
+    a key-pose run, ``kp`` (the executor's defaults) or ``kp:<field>=<value>[,...]``
+    (:class:`~topic_rl.envs.keypose_env.ExecutorConfig` fields, e.g. ``kp:refine_held=3``)."""
+    from dataclasses import fields
+
+    from topic_rl.envs.keypose_env import ExecutorConfig
+
     kind, _, value = text.partition(":")
     try:
         if kind == "ens":
             return {"temporal_ensemble": True, "ensemble_decay": float(value)}
         if kind == "rh":
             return {"temporal_ensemble": False, "steps_per_chunk": int(value)}
+        if kind == "kp":
+            types = {f.name: f.type for f in fields(ExecutorConfig)}
+            executor = {}
+            for item in filter(None, value.split(",")):
+                name, _, number = item.partition("=")
+                if name not in types:
+                    raise SystemExit(f"--schemes: {text!r}: {name!r} is not an executor field ({sorted(types)})")
+                executor[name] = int(number) if types[name] in (int, "int") else float(number)
+            try:
+                ExecutorConfig(**executor)  # a bad value fails before anything runs
+            except ValueError as err:
+                raise SystemExit(f"--schemes: {text!r}: {err}") from None
+            return {"action": "keypose", "temporal_ensemble": False, "steps_per_chunk": 1, "executor": executor}
     except ValueError:
         pass
-    raise SystemExit(f"--schemes: {text!r} is not ens:<decay> or rh:<steps per query>, e.g. ens:0.01 rh:4")
+    raise SystemExit(f"--schemes: {text!r} is not ens:<decay>, rh:<steps per query> or kp[:<executor "
+                     "field>=<value>,...], e.g. ens:0.01 rh:4 kp:refine_held=3")
 
 
 def int_at_least(low: int):
@@ -87,7 +108,11 @@ def main() -> None:
             raise SystemExit(f"--sample-steps: {args.sample_steps} is more than the head's "
                              f"{head.ddpm.num_steps} noise levels")
         head.sample_steps = args.sample_steps
+    keypose = cfg.policy.get("action", "dense") == "keypose"
     for text, scheme in schemes.items():  # checked now, not after the schemes before it ran
+        if (scheme.get("action") == "keypose") != keypose:
+            raise SystemExit(f"--schemes: {text!r} does not fit {args.run}'s policy.action="
+                             f"{cfg.policy.get('action', 'dense')} (kp:... for key poses, ens:/rh: for dense)")
         if not 1 <= scheme.get("steps_per_chunk", 1) <= horizon:
             raise SystemExit(f"--schemes: {text!r} executes more actions per query than the "
                              f"policy's horizon {horizon} (or fewer than 1)")

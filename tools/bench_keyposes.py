@@ -8,10 +8,10 @@ key-pose policy can reach at best with this executor; where it falls short, the 
 (or the key frames) is the limit, not the policy.
 
 A second replay closes the loop on the held object: after the grasp, each key pose is
-turned into the tcp pose that puts the object, as it now sits in the hand, at its demo pose,
-and re-sent ``--refine`` times with the object's pose read again each time (what the head's
-object anchor does at every query). Insertions need it: the object is never held exactly
-as in the demo.
+turned into the tcp pose that puts the object, as it now sits in the hand, at its demo pose
+(what the head's object anchor does at every query), and the executor's ``refine_held``
+(``--refine``) re-reads the object after arrival and corrects the tcp by the object's error.
+Insertions need it: the object is never held exactly as in the demo.
 
     python tools/bench_keyposes.py --suite envs/mini.yaml --demos 20
 
@@ -36,14 +36,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 
 
-def replay(env, poses: torch.Tensor, seed: int, extra_holds: int = 3, held: list | None = None,
-           refine: int = 0) -> tuple[bool, int]:
+def replay(env, poses: torch.Tensor, seed: int, extra_holds: int = 3, held: list | None = None) -> tuple[bool, int]:
     """Play ``poses`` from ``seed``; then hold the last one up to ``extra_holds`` more times.
 
     ``held`` (closed loop on the held object): per key pose ``None`` (send it as it is) or
-    ``(entry key, the object's demo pose there)``: the tcp target is then where the tcp must
-    be for the object, *as it now sits in the hand*, to reach its demo pose, read again from
-    the observation and sent again ``refine`` more times (RVT-2's coarse-to-fine, in time)."""
+    ``(entry key, the object's demo pose there)``: the tcp target sent is then where the tcp
+    must be for the object, *as it now sits in the hand*, to reach its demo pose; an env whose
+    executor has ``refine_held`` re-reads the object after arrival and corrects."""
     from topic_rl.poses import pose_inv, pose_mul
 
     td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, []))
@@ -51,46 +50,49 @@ def replay(env, poses: torch.Tensor, seed: int, extra_holds: int = 3, held: list
     plan = [(p, None if held is None else held[i]) for i, p in enumerate(poses)]
     plan += [plan[-1]] * extra_holds
     for pose, hold in plan:
-        for _ in range(1 + (refine if hold is not None else 0)):
-            action = pose
-            if hold is not None:
-                key, demo_obj = hold
-                obs = td["observation"]
-                tcp, obj = obs["extra", "tcp_pose"], obs.get(key)
-                target = pose_mul(pose_mul(demo_obj, pose_inv(obj)), tcp)
-                action = torch.cat([target, pose[7:]])
-            td["action"] = action
-            out = env.step(td)["next"]
-            success |= bool(out["success"])
-            steps += int(out["inner_steps"])
-            if bool(out["done"]) or success:
-                return success, steps
-            td = out
+        action = pose
+        if hold is not None:
+            key, demo_obj = hold
+            obs = td["observation"]
+            tcp, obj = obs["extra", "tcp_pose"], obs.get(key)
+            action = torch.cat([pose_mul(pose_mul(demo_obj, pose_inv(obj)), tcp), pose[7:]])
+        td["action"] = action
+        out = env.step(td)["next"]
+        success |= bool(out["success"])
+        steps += int(out["inner_steps"])
+        if bool(out["done"]) or success:
+            return success, steps
+        td = out
     return success, steps
 
 
 def held_objects(ep, frames: list[int]) -> list:
-    """Per key frame, the object the gripper holds there (the full-pose object entry nearest
-    the tcp where the gripper last closed) and its demo pose; ``None`` while nothing is held."""
-    from topic_rl.modules.keypose_head import frame_layout
+    """Per key frame, ``(entry, the object's demo pose there)`` for the object the fingers hold
+    on arriving there in the demo (the executor's rule: the finger joints closed on something,
+    the full-pose object entry nearest the tcp), ``None`` where nothing is held: PushCube's
+    fingers closed on nothing do not count, nor does a grasp's own key frame (the fingers close
+    after it). The executor decides the same when the key pose is sent, after the previous one's
+    gripper change."""
+    from topic_rl.modules.keypose_head import QPOS, TCP_FRAME, frame_layout
+    from topic_rl.poses import held_objects as fingers_hold
 
     layout = frame_layout(ep["observation"][:1], max_entry_dim=32)
-    objects = [k for k, full in zip(layout.keys, layout.full_pose) if full and k != ("extra", "tcp_pose")]
-    grip = ep["action"][:, -1]
+    objects = [k for k, full in zip(layout.keys, layout.full_pose) if full and k != TCP_FRAME]
     obs = lambda i: ep["observation"][i] if i < len(ep) else ep["next", "observation"][len(ep) - 1]  # noqa: E731
-    out, key = [], None
+    out = []
     for i in frames:
-        g = float(grip[min(i, len(ep) - 1)])
-        if g < 0 and objects:
-            if key is None:  # the grasp: the object nearest the tcp (a push's cube counts too)
-                o = obs(i)
-                key = min(objects, key=lambda e: float((o.get(e)[:3] - o["extra", "tcp_pose"][:3]).norm()))
-                out.append(None)  # the grasp itself is a tcp pose
-                continue
-            out.append((key, obs(i).get(key).float()))
-        else:
-            key = None
+        sent = obs(i)
+        if not objects:
             out.append(None)
+            continue
+        positions = torch.stack([sent.get(k)[:3] for k in objects]).float()
+        tcp = sent.get(TCP_FRAME)[:3].float()
+        held = fingers_hold(positions, tcp, sent.get(QPOS).float())
+        if not bool(held.any()):
+            out.append(None)
+            continue
+        k = objects[int((positions - tcp).norm(dim=-1).masked_fill(~held, float("inf")).argmin())]
+        out.append((k, obs(i).get(k).float()))
     return out
 
 
@@ -101,7 +103,8 @@ def main(argv=None) -> int:
     parser.add_argument("--demos", type=int, default=20, help="demos replayed per task (at most its count)")
     parser.add_argument("--cache", type=Path, default=None)
     parser.add_argument("--refine", type=int, default=3,
-                        help="closed loop on the held object: re-sends per key pose (0: that column is skipped)")
+                        help="closed loop on the held object: the executor's refine_held, corrections per key "
+                             "pose (0: that column is skipped)")
     args = parser.parse_args(argv)
 
     from topic_rl.data.buffers import ActionTargets
@@ -130,6 +133,7 @@ def main(argv=None) -> int:
         cfg = ActionTargets("keypose").keyframes
         cfg = KeyframeConfig(**{**cfg.__dict__, "rule": task.keyframes})
         env = make_env(task, suite, executor=ExecutorConfig())
+        closed_env = make_env(task, suite, executor=ExecutorConfig(refine_held=args.refine)) if args.refine else None
         starts, lengths = episode_bounds(demos)
         n = min(args.demos, len(starts))
         counts, wins, closed, replay_steps, demo_steps = [], 0, 0, 0, 0
@@ -142,12 +146,13 @@ def main(argv=None) -> int:
                 ok, steps = replay(env, poses, int(ep["seed"][0]))
                 wins += ok
                 if args.refine:
-                    closed += replay(env, poses, int(ep["seed"][0]), held=held_objects(ep, frames),
-                                     refine=args.refine)[0]
+                    closed += replay(closed_env, poses, int(ep["seed"][0]), held=held_objects(ep, frames))[0]
                 replay_steps += steps
                 demo_steps += length
         finally:
             env.close()
+            if closed_env is not None:
+                closed_env.close()
         rate = wins / max(n, 1)
         figures["executor_success"][task.name] = round(rate, 4)
         figures["executor_success_closed_loop"][task.name] = round(closed / max(n, 1), 4) if args.refine else None

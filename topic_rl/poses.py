@@ -101,3 +101,21 @@ def matrix_to_rotation_6d(m: torch.Tensor) -> torch.Tensor:
 def matrix_to_euler_xyz(m: torch.Tensor) -> torch.Tensor:
     """XYZ Euler angles, the convention of ManiSkill's end-effector pose controllers."""
     return rc.matrix_to_euler_angles(m, "XYZ")
+
+
+# The Panda's fingers, read from its two finger joints (0-0.04 m each), say whether it holds something.
+OPEN_WIDTH = 0.07  # the joints sum above this when open
+EMPTY_WIDTH = 0.005  # ... and below this when closed on nothing (PushCube's closed pusher)
+HOLD_RADIUS = 0.15  # m: a held object's frame lies this close to the tcp (a peg held at its end: 10 cm)
+
+
+def held_objects(positions: torch.Tensor, tcp: torch.Tensor, qpos: torch.Tensor | None) -> torch.Tensor:
+    """``[*B, N]``: which of the objects at ``positions [*B, N, 3]`` the Panda's fingers may
+    hold: closed on something (the finger joints ``qpos[..., -2:]`` sum between
+    ``EMPTY_WIDTH`` and ``OPEN_WIDTH``) and within ``HOLD_RADIUS`` of the tcp. Without the
+    finger joints, every object counts."""
+    near = (positions - tcp.unsqueeze(-2)).norm(dim=-1) < HOLD_RADIUS
+    if qpos is None:
+        return torch.ones_like(near)
+    width = qpos[..., -2:].sum(-1, keepdim=True)
+    return near & (width > EMPTY_WIDTH) & (width < OPEN_WIDTH)

@@ -76,3 +76,47 @@ def test_executor_follows_a_scene_rebuilt_on_reset():
             assert pose_distance(out["observation", "extra", "tcp_pose"], target)[0] < 0.006
     finally:
         env.close()
+
+
+def _grasp_cube(env, seed: int) -> TensorDict:
+    """Down onto PickCube's cube, close the fingers, lift it 5 cm: the cube is then held."""
+    td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, []))
+    above = env.tcp_pose().clone()
+    cube = td["observation", "extra", "obj_pose"][:3]
+    for height, gripper in ((0.06, 1.0), (0.0, 1.0), (0.0, -1.0), (0.05, -1.0)):
+        target = above.clone()
+        target[:3] = cube + torch.tensor([0.0, 0.0, height])
+        td["action"] = torch.cat([target, torch.tensor([gripper])])
+        td = env.step(td)["next"]
+    return td
+
+
+def test_refine_held_puts_the_held_object_where_the_key_pose_puts_it():
+    """With ``refine_held`` the executor corrects by the held cube's error after arrival: the
+    cube ends closer to ``target * (tcp^-1 * cube)`` (its in-hand transform when the key pose
+    was sent) than with the tcp's own tolerance."""
+    from topic_rl.poses import pose_inv, pose_mul
+
+    errors = {}
+    for refine in (0, 4):
+        env = KeyPoseEnv(ManiSkillEnv("PickCube-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose",
+                                      max_episode_steps=200), ExecutorConfig(refine_held=refine))
+        try:
+            assert env._held_object(env.reset(TensorDict({"episode_seed": torch.tensor(1)}, []))["observation"]) is None
+            td = _grasp_cube(env, seed=1)
+            assert env._held_object(td["observation"])[0] == "obj_pose"
+            tcp, cube = env.tcp_pose(), td["observation", "extra", "obj_pose"]
+            away = cube[:2] - td["observation", "extra", "goal_pos"][:2]  # PickCube ends at its goal
+            target = tcp.clone()
+            target[:2] += 0.08 * away / away.norm()
+            target[2] += 0.03
+            goal = pose_mul(target, pose_mul(pose_inv(tcp), cube))
+            td["action"] = torch.cat([target, torch.tensor([-1.0])])
+            out = env.step(td)["next"]
+            assert not bool(out["done"])
+            errors[refine] = pose_distance(out["observation", "extra", "obj_pose"], goal)
+        finally:
+            env.close()
+    dist, angle = errors[4]
+    assert dist < 0.0015 and angle < 0.015, errors
+    assert dist < errors[0][0], errors

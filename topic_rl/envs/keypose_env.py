@@ -11,7 +11,18 @@ hold from there. One step of this env is one key pose:
    always solves a small step, and lag does not accumulate);
 2. the arm then holds the target until it is within ``pos_tolerance`` / ``rot_tolerance``
    or ``settle_steps`` have passed;
-3. a changed gripper command is applied on arrival and held ``gripper_steps`` steps.
+3. with ``refine_held`` > 0, while the fingers hold an object (the observation's full-pose
+   object entry nearest the tcp, the key-pose head's rule), the key pose is read as the pose
+   it puts that object at, with the object as it sits in the hand when the key pose is sent.
+   After arrival the object's pose is read again and the tcp target corrected by the object's
+   error, up to ``refine_held`` times, until the object is within ``refine_pos_tolerance`` /
+   ``refine_rot_tolerance`` of where it should be (each correction is added to the previous
+   target, so the arm's shortfall under load is made up; an error over 1 cm or 0.1 rad means
+   the object is blocked, and corrections stop): a closed loop on the held object, what
+   ManiSkill's own insertion solution does before it pushes the peg in (RVT-2's coarse-to-fine
+   in time). An insertion's clearance (3 mm for PegInsertionSide) is below the tcp's
+   tolerance and below how much a peg turns in the fingers on the way;
+4. a changed gripper command is applied on arrival and held ``gripper_steps`` steps.
 
 Every inner control step counts toward the inner env's episode limit; the step ends at once
 when the inner episode ends. ``success`` is the task's success at *any* inner step (so
@@ -41,6 +52,7 @@ from torchrl.envs import EnvBase
 
 from topic_rl.envs.maniskill import ManiSkillEnv
 from topic_rl.poses import (
+    held_objects,
     interpolate_pose,
     matrix_to_euler_xyz,
     pose_distance,
@@ -51,6 +63,7 @@ from topic_rl.poses import (
 )
 
 KEYPOSE_DIM = 8
+REFINE_RADIUS_M, REFINE_RADIUS_RAD = 0.01, 0.1  # a held object's error past which corrections stop
 
 
 @dataclass(frozen=True)
@@ -64,9 +77,15 @@ class ExecutorConfig:
     settle_steps: int = 8
     gripper_steps: int = 6
     max_inner_steps: int = 100  # per key pose, motion and holds together
+    refine_held: int = 0  # corrections of a held object's pose per key pose (0: the tcp's pose only)
+    refine_pos_tolerance: float = 0.001
+    refine_rot_tolerance: float = 0.01
 
     def __post_init__(self):
-        for name in ("max_step_m", "max_step_rad", "pos_tolerance", "rot_tolerance"):
+        if self.refine_held < 0:
+            raise ValueError(f"executor.refine_held must be 0 or more, got {self.refine_held}")
+        for name in ("max_step_m", "max_step_rad", "pos_tolerance", "rot_tolerance",
+                     "refine_pos_tolerance", "refine_rot_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"executor.{name} must be positive, got {getattr(self, name)}")
         if self.max_inner_steps < 1:
@@ -161,21 +180,25 @@ class KeyPoseEnv(EnvBase):
             state["obs"], state["flags"] = obs, (terminated, truncated, info["success"])
             return bool((terminated | truncated).reshape(-1)[0]) or state["steps"] >= cfg.max_inner_steps
 
-        start = self.tcp_pose()
-        dist, angle = pose_distance(start, target)
-        n = max(1, math.ceil(max(float(dist) / cfg.max_step_m, float(angle) / cfg.max_step_rad)))
-        stop = False
-        for k in range(1, n + 1):
-            if inner(self._delta_action(interpolate_pose(start, target, k / n), self._gripper)):
-                stop = True
-                break
-        for _ in range(cfg.settle_steps if not stop else 0):
-            dist, angle = pose_distance(self.tcp_pose(), target)
-            if dist <= cfg.pos_tolerance and angle <= cfg.rot_tolerance:
-                break
-            if inner(self._delta_action(target, self._gripper)):
-                stop = True
-                break
+        held = self._held_object(tensordict.get("observation", None)) if cfg.refine_held else None
+        stop = self._reach(target, cfg.pos_tolerance, cfg.rot_tolerance, inner)
+        if held is not None and not stop:
+            key, in_hand = held
+            goal = pose_mul(target, in_hand)  # where this key pose puts the held object
+            for _ in range(cfg.refine_held):
+                obj = self._entry_pose(state["obs"], key)
+                dist, angle = pose_distance(obj, goal)
+                if dist <= cfg.refine_pos_tolerance and angle <= cfg.refine_rot_tolerance:
+                    break
+                if dist > REFINE_RADIUS_M or angle > REFINE_RADIUS_RAD:
+                    break  # blocked (a jammed insertion): more corrections would only push harder
+                # the target moves by the object's error, target' = goal * obj^-1 * target: what
+                # the arm falls short of its target by under load is kept (integral action; a
+                # target re-based on the tcp's pose would repeat the same shortfall)
+                target = pose_mul(pose_mul(goal, pose_inv(obj)), target)
+                if self._reach(target, cfg.refine_pos_tolerance, cfg.refine_rot_tolerance, inner):
+                    stop = True
+                    break
         if not stop and gripper != self._gripper:
             self._gripper = gripper
             for _ in range(cfg.gripper_steps):
@@ -188,6 +211,48 @@ class KeyPoseEnv(EnvBase):
         out["reward"] = torch.tensor([state["reward"]], dtype=torch.float32, device=self.device)
         out["inner_steps"] = torch.tensor([state["steps"]], dtype=torch.int64, device=self.device)
         return self.env._pack(state["obs"], out)
+
+    def _reach(self, target: torch.Tensor, pos_tolerance: float, rot_tolerance: float, inner) -> bool:
+        """The straight line to ``target``, then settling until within the tolerances; True
+        when ``inner`` says the key pose must stop."""
+        cfg, start = self.cfg, self.tcp_pose()
+        dist, angle = pose_distance(start, target)
+        n = max(1, math.ceil(max(float(dist) / cfg.max_step_m, float(angle) / cfg.max_step_rad)))
+        for k in range(1, n + 1):
+            if inner(self._delta_action(interpolate_pose(start, target, k / n), self._gripper)):
+                return True
+        for _ in range(cfg.settle_steps):
+            dist, angle = pose_distance(self.tcp_pose(), target)
+            if dist <= pos_tolerance and angle <= rot_tolerance:
+                break
+            if inner(self._delta_action(target, self._gripper)):
+                return True
+        return False
+
+    @staticmethod
+    def _entry_pose(obs, key: str) -> torch.Tensor:
+        """The world pose ``[7]`` of ``extra/<key>`` in an observation (a TensorDict or
+        ManiSkill's nested dict with its batch of one)."""
+        return torch.as_tensor(obs["extra"][key]).reshape(-1)[:7].float()
+
+    def _held_object(self, obs) -> tuple[str, torch.Tensor] | None:
+        """``(entry, tcp^-1 * object)`` for the object the fingers hold, or ``None``."""
+        if obs is None or "extra" not in obs.keys() or "agent" not in obs.keys():
+            return None
+        extra = obs["extra"]
+        names = [k for k in extra.keys() if k.endswith("_pose") and k != "tcp_pose"
+                 and torch.as_tensor(extra[k]).numel() == 7]
+        if not names:
+            return None
+        tcp = self.tcp_pose()
+        poses = torch.stack([self._entry_pose(obs, k) for k in names])
+        qpos = torch.as_tensor(obs["agent"]["qpos"]).reshape(-1).float()
+        held = held_objects(poses[:, :3], tcp[:3], qpos)
+        if not bool(held.any()):
+            return None
+        dist = (poses[:, :3] - tcp[:3]).norm(dim=-1).masked_fill(~held, float("inf"))
+        i = int(dist.argmin())
+        return names[i], pose_mul(pose_inv(tcp), poses[i])
 
     def _set_seed(self, seed: int | None) -> None:
         self.env._set_seed(seed)

@@ -53,6 +53,8 @@ from torch import nn
 from topic_rl.modules.heads import ChunkHead
 from topic_rl.modules.tokenizers import IMAGE_GROUPS, token_names
 from topic_rl.poses import (
+    OPEN_WIDTH,
+    held_objects,
     matrix_to_quat,
     matrix_to_rotation_6d,
     pose_inv,
@@ -67,9 +69,6 @@ KEYPOSE_DIM = 8
 OFFSETS = ("choose", "mix")
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
 QPOS = ("agent", "qpos")
-OPEN_WIDTH = 0.07  # Panda: the two finger joints (0-0.04 m each) sum above this when open
-EMPTY_WIDTH = 0.005  # ... and below this when closed on nothing (PushCube's closed pusher)
-HOLD_RADIUS = 0.15  # m: a held object's frame lies this close to the tcp (a peg held at its end: 10 cm)
 TEMPLATES = ("all", "seeded")
 
 
@@ -382,18 +381,6 @@ class KeyPoseHead(ChunkHead):
     def forward(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                 names: torch.Tensor | None = None) -> torch.Tensor:
         return self.predict(self.distribution(features, mask, observation, names))
-
-
-def held_objects(positions: torch.Tensor, tcp: torch.Tensor, qpos: torch.Tensor | None) -> torch.Tensor:
-    """``[*B, N]``: which of the objects at ``positions [*B, N, 3]`` the Panda's fingers may
-    hold: closed on something (the finger joints ``qpos[..., -2:]`` sum between
-    ``EMPTY_WIDTH`` and ``OPEN_WIDTH``) and within ``HOLD_RADIUS`` of the tcp. Without the
-    finger joints, every object counts."""
-    near = (positions - tcp.unsqueeze(-2)).norm(dim=-1) < HOLD_RADIUS
-    if qpos is None:
-        return torch.ones_like(near)
-    width = qpos[..., -2:].sum(-1, keepdim=True)
-    return near & (width > EMPTY_WIDTH) & (width < OPEN_WIDTH)
 
 
 def joint_logp(dist: dict) -> torch.Tensor:

@@ -68,6 +68,8 @@ def main(argv=None) -> int:
     parser.add_argument("--load-policy", default=None,
                         help="a state dict written by --save-policy: evaluate it instead of training "
                              "(inference settings such as --min-move may differ from its run's)")
+    parser.add_argument("--refine-held", type=int, default=0,
+                        help="the executor's refine_held: corrections of a held object's pose per key pose")
     args = parser.parse_args(argv)
 
     from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization
@@ -129,12 +131,12 @@ def main(argv=None) -> int:
         torch.save(policy.state_dict(), args.save_policy)
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2, backend="serial",
                                             steps_per_chunk=1, temporal_ensemble=False, action="keypose",
-                                            progress=False))
+                                            executor={"refine_held": args.refine_held}, progress=False))
     t0 = time.time()
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "samples": args.samples, "steps": args.steps,
            "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
-           "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
+           "refine_held": args.refine_held, "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")
     print(json.dumps(out))

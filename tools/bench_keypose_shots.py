@@ -59,7 +59,8 @@ def main(argv=None) -> int:
                         help="each object's own random shift in training (metres; BCConfig.object_shift)")
     parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
     parser.add_argument("--base-policy", default=None,
-                        help="a base session's policy.pt (its recipe's default policy settings): start there")
+                        help="a base session's policy.pt (a grid's shared base, or recipes/base.py's "
+                             "checkpoint; its recipe's default policy settings): start there")
     parser.add_argument("--wordings", default="instruction", choices=["instruction", "paraphrases"],
                         help="training samples worded by the instruction alone or by the suite's "
                              "paraphrases too (the recipes' default: paraphrases)")
@@ -116,6 +117,8 @@ def main(argv=None) -> int:
         if not path.is_file():
             sys.exit(f"--base-policy {path}: no such file; pass a shared base session's policy.pt")
         state = torch.load(path, map_location="cpu", weights_only=False)
+        if "optim" in state and "policy" in state:  # recipes/base.py's training checkpoint
+            state = state["policy"]
         policy.load_state_dict(state)  # the tokenizer takes the base's registered entries with it
         fit_normalization(policy, part, encoder, actions=False)
     else:

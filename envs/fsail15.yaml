@@ -179,6 +179,8 @@ tasks:
     split: incremental
     num_demos: 10
     max_episode_steps: 300
+    executor:                  # a strike: at 1 cm per control step the ball stops short of the goal
+      max_step_m: 0.02         # (replays 0/10; 2 cm: 10/10, BENCHMARKS.md "The executor replaying")
     instruction: roll the ball into the goal region
     paraphrases:
       - push the ball so that it rolls onto the target

@@ -17,12 +17,14 @@ Insertions need it: the object is never held exactly as in the demo.
 
 The last line is JSON: ``executor_success`` {task: rate} (open loop),
 ``executor_success_closed_loop``, ``keyframes_per_demo`` {task: mean}, ``steps_ratio`` {task:
-open-loop replay control steps / demo steps}.
+open-loop replay control steps / demo steps; a replay that never succeeds counts every step
+of its episode limit}.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -36,8 +38,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 
 
-def replay(env, poses: torch.Tensor, seed: int, extra_holds: int = 3, held: list | None = None) -> tuple[bool, int]:
-    """Play ``poses`` from ``seed``; then hold the last one up to ``extra_holds`` more times.
+def replay(env, poses: torch.Tensor, seed: int, held: list | None = None) -> tuple[bool, int]:
+    """Play ``poses`` from ``seed``; then hold the last one until the episode ends, as a policy
+    that keeps predicting it does (a struck ball needs its time to roll into the goal).
 
     ``held`` (closed loop on the held object): per key pose ``None`` (send it as it is) or
     ``(entry key, the object's demo pose there)``: the tcp target sent is then where the tcp
@@ -48,8 +51,8 @@ def replay(env, poses: torch.Tensor, seed: int, extra_holds: int = 3, held: list
     td = env.reset(TensorDict({"episode_seed": torch.tensor(seed)}, []))
     success, steps = False, 0
     plan = [(p, None if held is None else held[i]) for i, p in enumerate(poses)]
-    plan += [plan[-1]] * extra_holds
-    for pose, hold in plan:
+    for k in itertools.count():
+        pose, hold = plan[min(k, len(plan) - 1)]
         action = pose
         if hold is not None:
             key, demo_obj = hold
@@ -63,7 +66,7 @@ def replay(env, poses: torch.Tensor, seed: int, extra_holds: int = 3, held: list
         if bool(out["done"]) or success:
             return success, steps
         td = out
-    return success, steps
+    raise AssertionError("unreachable")
 
 
 def held_objects(ep, frames: list[int]) -> list:

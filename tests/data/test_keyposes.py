@@ -109,3 +109,30 @@ def test_keyframes_need_state_dict_observations():
 def test_bad_keyframe_rule_is_refused():
     with pytest.raises(ValueError, match="keyframes rule"):
         KeyframeConfig(rule="awe")
+
+
+def _stick_episode(rotation_actions: bool) -> TensorDict:
+    """A drawing stroke by a gripperless arm (``panda_stick``: 6-number actions) that stops at
+    the triangle's corners (steps 10 and 20)."""
+    tcp = _path([(0, 0, 0.1), (0.1, 0, 0.1), (0.05, 0.08, 0.1), (0, 0, 0.1)])  # 31 observations
+    action = torch.zeros(30, 6)
+    if rotation_actions:
+        action[:, 5] = torch.linspace(-0.05, 0.05, 30)  # the last number is a yaw rate, not a gripper
+    qvel = _still(tcp, stops=(10, 20))
+    return TensorDict({
+        "observation": {"extra": {"tcp_pose": tcp[:-1]}, "agent": {"qvel": qvel}},
+        "next": {"observation": {"extra": {"tcp_pose": tcp[1:]}, "agent": {"qvel": qvel}}},
+        "action": action, "episode": torch.zeros(30, dtype=torch.long),
+    }, [30])
+
+
+@pytest.mark.parametrize("rotation_actions", [False, True])
+def test_a_robot_without_a_gripper_has_no_gripper_key_frames(rotation_actions):
+    # read as a gripper command, panda_stick's yaw rate changed every step: 100 key frames per
+    # DrawTriangle demo instead of its corners; a padded zero made a "close" at step 0
+    ep = _stick_episode(rotation_actions)
+    assert episode_keyframes(ep) == [10, 20, 30]
+    td = ActionTargets("keypose").add(ep.clone(), action_dim=7)
+    assert td["action"].shape[-1] == 7  # padded to the suite's width after the key frames
+    assert torch.equal(td["keyframe"].unique(), torch.tensor([10, 20, 30]))
+    assert (td["action_chunk"][..., 7] == 1.0).all()  # the gripper command stays open

@@ -79,6 +79,23 @@ def test_valid_minimal_suite(tmp_path):
     suite = load_suite(_write(tmp_path, DEFAULTS + GOOD_TASK))
     assert suite.task("PushCube").max_episode_steps == 100
     assert suite.instructions == ("push it", "a", "b", "c")
+    assert suite.task("PushCube").executor == ()
+
+
+def test_a_tasks_executor_settings_reach_its_key_pose_env(tmp_path):
+    from topic_rl.envs.factory import make_env
+    from topic_rl.envs.keypose_env import ExecutorConfig
+
+    text = (DEFAULTS.replace("obs_mode: state", "obs_mode: state_dict")
+            .replace("pd_joint_pos", "pd_ee_delta_pose") + GOOD_TASK + "    executor: {max_step_m: 0.02}\n")
+    suite = load_suite(_write(tmp_path, text))
+    task = suite.task("PushCube")
+    assert task.executor == (("max_step_m", 0.02),)
+    env = make_env(task, suite, executor=ExecutorConfig(settle_steps=3))
+    try:  # the task's own field over the evaluation's settings, the rest as the evaluation set them
+        assert env.cfg == ExecutorConfig(settle_steps=3, max_step_m=0.02)
+    finally:
+        env.close()
 
 
 @pytest.mark.parametrize(
@@ -100,6 +117,11 @@ def test_valid_minimal_suite(tmp_path):
          "none equal to the instruction or one of its paraphrases"),
         (DEFAULTS + GOOD_TASK.replace("split: base", "split: incremental"), "tasks",
          "at least one task with split: base"),
+        (DEFAULTS + GOOD_TASK + "    executor: {max_speed: 2}\n", "tasks[0] (PushCube).executor.max_speed",
+         "one of the executor fields"),
+        (DEFAULTS + GOOD_TASK + "    executor: {max_step_m: -0.01}\n", "tasks[0] (PushCube).executor",
+         "executor.max_step_m must be positive"),
+        (DEFAULTS + GOOD_TASK + "    executor: fast\n", "tasks[0] (PushCube).executor", "a mapping of key-pose"),
     ],
 )
 def test_suite_errors_name_file_field_and_form(tmp_path, text, field, expected):

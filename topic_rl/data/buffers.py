@@ -65,10 +65,13 @@ class ActionTargets:
         """``td`` (one task's demo transitions) with its targets added."""
         if self.kind == "dense":
             return add_action_chunks(td, self.horizon, action_dim)
+        cfg = self.keyframes if rule is None else replace(self.keyframes, rule=rule)
+        # key frames read the gripper from the task's own action width (a padded zero is not
+        # a gripper command), so the padding to the suite's width comes after them
+        td = add_keypose_targets(td, self.horizon, cfg, self.samples)
         if action_dim is not None and td["action"].shape[-1] < action_dim:
             td["action"] = F.pad(td["action"], (0, action_dim - td["action"].shape[-1]))
-        cfg = self.keyframes if rule is None else replace(self.keyframes, rule=rule)
-        return add_keypose_targets(td, self.horizon, cfg, self.samples)
+        return td
 
 
 def as_targets(horizon: int | ActionTargets) -> ActionTargets:

@@ -22,7 +22,8 @@ and ``action_is_pad`` ``[N, K]`` (past the last key pose the last one is repeate
 the dense action chunks use, so the replay buffers and BC losses take either.
 
 What the rules read: ``observation/extra/tcp_pose``, ``observation/agent/qvel`` (state_dict
-and camera observation modes hold both) and the gripper command, the action's last entry.
+and camera observation modes hold both) and the gripper command, the action's seventh entry
+(a robot without a gripper, ``panda_stick``, keeps it open: its actions have six).
 
 Example:
     >>> from topic_rl.data.keyposes import KeyframeConfig, episode_keyframes  # doctest: +SKIP
@@ -46,6 +47,7 @@ RULES = ("peract", "path_error")
 TCP_KEY = ("observation", "extra", "tcp_pose")
 QVEL_KEY = ("observation", "agent", "qvel")
 GRIPPER_OPEN = 1.0  # the Panda's gripper command after a reset
+GRIPPER_INDEX = 6  # pd_ee_delta_pose: position 3, rotation 3, then the gripper (if the robot has one)
 
 
 @dataclass(frozen=True)
@@ -188,7 +190,12 @@ def _episode_arrays(ep: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, tor
                 f"demo has no {'/'.join(key)} entry: key frames need state_dict (or camera) "
                 "observations; set the suite's obs_mode to state_dict and regenerate the demos")
     tcp = torch.cat([ep.get(TCP_KEY), ep.get(("next",) + TCP_KEY)[-1:]]).float()
-    return tcp, ep.get(QVEL_KEY).float(), ep.get("action")[:, -1].float()
+    action = ep.get("action")
+    if action.shape[-1] > GRIPPER_INDEX:
+        gripper = action[:, GRIPPER_INDEX].float()
+    else:  # a robot without a gripper (panda_stick: 6 numbers, its last one a rotation)
+        gripper = torch.full(action.shape[:1], GRIPPER_OPEN)
+    return tcp, ep.get(QVEL_KEY).float(), gripper
 
 
 def episode_keyframes(ep: TensorDictBase, cfg: KeyframeConfig = KeyframeConfig()) -> list[int]:

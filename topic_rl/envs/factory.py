@@ -8,6 +8,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import torch
@@ -33,7 +34,8 @@ def make_env(
 
     ``instruction_id`` selects a paraphrase (default: the task's main instruction).
     ``executor`` wraps it in a :class:`~topic_rl.envs.keypose_env.KeyPoseEnv` (actions are
-    key poses). ``overrides`` replace any of ``obs_mode``, ``control_mode``, ``max_episode_steps``.
+    key poses), with the task's own executor settings (its suite entry's ``executor``) over
+    it. ``overrides`` replace any of ``obs_mode``, ``control_mode``, ``max_episode_steps``.
     """
     kwargs = dict(
         obs_mode=task.obs_mode,
@@ -53,7 +55,9 @@ def make_env(
             env_kwargs=task.env_kwargs(),
             **kwargs,
         )
-        return env if executor is None else KeyPoseEnv(env, executor)
+        if executor is None:
+            return env
+        return KeyPoseEnv(env, dataclasses.replace(executor, **dict(task.executor)))
     except ValueError as err:  # name the suite file and task the bad value came from
         raise ValueError(f"{suite.path}: task {task.name}: {err}") from None
 

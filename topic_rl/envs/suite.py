@@ -46,7 +46,9 @@ _TASK_FIELDS = {
 }
 _OPTIONAL_TASK_FIELDS = {"robot_uids": (str, "a ManiSkill robot id such as 'panda_stick'"),
                          "keyframes": (str, "a key-frame rule: 'peract' (default) or 'path_error'"),
-                         "eval_paraphrases": (list, "a list of instruction strings used only at test time")}
+                         "eval_paraphrases": (list, "a list of instruction strings used only at test time"),
+                         "executor": (dict, "a mapping of key-pose executor fields "
+                                            "(topic_rl.envs.keypose_env.ExecutorConfig), e.g. {max_step_m: 0.02}")}
 KEYFRAME_RULES = ("peract", "path_error")
 _SUITE_FIELDS = {"name", "description", "defaults", "tasks", "shots", "sim_backend", "action_dim"}
 
@@ -87,6 +89,9 @@ class TaskSpec:
     eval_paraphrase_ids: tuple[int, ...] = ()
     robot_uids: str | None = None
     keyframes: str = "peract"  # how key frames are found in its demos (topic_rl.data.keyposes)
+    # the key-pose executor's settings this task needs, over eval.executor's ((field, value), ...):
+    # a strike must leave at the demo's speed (RollBall)
+    executor: tuple[tuple[str, Any], ...] = ()
 
     @property
     def eval_seeds(self) -> range:
@@ -168,6 +173,21 @@ def _check_type(path, where, value, typ, expected):
         raise SuiteError(path, where, expected, value)
 
 
+def _executor_fields(path: Path, where: str, fields: dict) -> tuple[tuple[str, Any], ...]:
+    """A task's executor settings, checked as ``ExecutorConfig`` checks them."""
+    from topic_rl.envs.keypose_env import ExecutorConfig
+
+    known = sorted(ExecutorConfig.__dataclass_fields__)
+    for key in fields:
+        if key not in known:
+            raise SuiteError(path, f"{where}.{key}", f"one of the executor fields {known}", "an unknown field")
+    try:
+        ExecutorConfig(**fields)
+    except (TypeError, ValueError) as err:
+        raise SuiteError(path, where, "valid executor settings", str(err)) from None
+    return tuple(sorted(fields.items()))
+
+
 def _resolve_task(path: Path, i: int, entry: Any, defaults: dict) -> dict:
     where = f"tasks[{i}]"
     if not isinstance(entry, dict):
@@ -193,6 +213,7 @@ def _resolve_task(path: Path, i: int, entry: Any, defaults: dict) -> dict:
         raise SuiteError(path, f"{where}.keyframes", f"one of {KEYFRAME_RULES}", task["keyframes"])
     if task.get("keyframes") is None:
         task.pop("keyframes", None)
+    task["executor"] = _executor_fields(path, f"{where}.executor", task.get("executor") or {})
     if not re.fullmatch(r"[A-Za-z0-9_]+-v\d+", task["env_id"]):
         raise SuiteError(path, f"{where}.env_id", "a ManiSkill environment id such as 'PickCube-v1'",
                          task["env_id"])

@@ -260,3 +260,47 @@ def test_scene_seen_from_the_gripper_translates_the_prediction_exactly(tiny_suit
     # seen in world positions, the same policy's decisions follow the positions
     (h, _), (h_moved, _) = decisions["world"]
     assert not torch.allclose(h, h_moved, atol=1e-4)
+
+
+def _drawing_obs(batch=2):
+    """A DrawTriangle-like observation: the stick's tcp, the goal's pose, the corners."""
+    verts = torch.tensor([0.1, 0.0, 0.02, 0.3, 0.0, 0.02, 0.2, 0.2, 0.02])
+    tcp = torch.tensor([0.0, 0.0, 0.12, 0.0, 1.0, 0.0, 0.0])
+    return TensorDict({"agent": {"qpos": torch.zeros(batch, 7)},
+                       "extra": {"tcp_pose": tcp.expand(batch, 7).clone(),
+                                 "goal_pose": torch.tensor([0.2, 0.07, 0.01, 1.0, 0, 0, 0]).expand(batch, 7).clone(),
+                                 "vertices": verts.expand(batch, 9).clone()}}, [batch])
+
+
+def test_each_point_of_a_point_set_is_a_frame_of_its_own():
+    obs = _drawing_obs()
+    layout = frame_layout(obs, max_entry_dim=32)
+    assert layout.keys[-3:] == [("extra", "vertices")] * 3 and layout.point == [-1, -1, 0, 1, 2]
+    assert layout.full_pose == [True, True, False, False, False]
+    # tokens in sorted key order: agent/qpos, goal_pose, tcp_pose, vertices: the three share one token
+    assert layout.token_index == [1, 2, 3, 3, 3]
+    head = KeyPoseHead(width=32, offsets="choose")
+    dist = head.distribution(torch.randn(2, 4 + 4, 32), torch.ones(2, 8, dtype=torch.bool), obs)
+    ref = dist["frames"]  # the world, goal, tcp, three corners, then the full poses' axis twins
+    assert torch.allclose(ref[0, 3:6, :3], obs["extra", "vertices"][0].reshape(3, 3))
+    # one name token, three pointer keys: the point's index tells the corners apart
+    logp = dist["frame_logp"][0, 0, 3:6]
+    assert len(set(logp.tolist())) == 3
+
+
+def test_a_point_frames_prediction_moves_with_its_point():
+    obs = _drawing_obs(1)
+    head = KeyPoseHead(width=32, offsets="choose", anchors=False)
+    with torch.no_grad():
+        head.proto_pos.zero_()  # every template on its frame (the corner) itself
+        head.template_used[0] = True
+    features, mask = torch.randn(1, 8, 32), torch.ones(1, 8, dtype=torch.bool)
+    dist = head.distribution(features, mask, obs)
+    corner = 3 + int(dist["frame_logp"][0, 0, 3:6].argmax())
+    shifted = obs.clone()
+    move = torch.tensor([0.05, -0.03, 0.0])
+    verts = shifted["extra", "vertices"].reshape(1, 3, 3)
+    shifted["extra", "vertices"] = (verts + move).reshape(1, 9)
+    cand = dist["candidates"][0, 0, 0, corner, 0, :3]
+    moved = head.distribution(features, mask, shifted)["candidates"][0, 0, 0, corner, 0, :3]
+    assert torch.allclose(moved - cand, move, atol=1e-6)

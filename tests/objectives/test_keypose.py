@@ -75,3 +75,21 @@ def test_entries_near_each_other_move_as_one():
     gap = e["goal_pose"][:, :3] - e["receptacle_pose"][:, :3]
     assert torch.allclose(gap, torch.tensor([-0.03, 0, 0]).expand(8, 3), atol=1e-6)
     assert (e["receptacle_pose"][:, :2] != torch.tensor([0.2, 0])).any()
+
+
+def test_a_point_set_moves_as_one_shape_with_its_relative_vectors():
+    """A drawn triangle's corners (DrawTriangle's extra/vertices) keep their form."""
+    quat = torch.tensor([0.0, 1.0, 0, 0])
+    tcp = torch.tensor([0.0, 0.0, 0.12])
+    verts = torch.tensor([[0.1, 0.0, 0.02], [0.3, 0.0, 0.02], [0.2, 0.2, 0.02]])
+    extra = {"tcp_pose": torch.cat([tcp, quat]).expand(6, 7), "vertices": verts.flatten().expand(6, 9),
+             "tcp_to_verts_pos": (verts - tcp).flatten().expand(6, 9)}
+    chunk = torch.cat([verts[0] + torch.tensor([0, 0, 0.05]), quat, torch.ones(1)]).expand(6, 1, 8)
+    td = TensorDict({"observation": {"extra": extra}, "action_chunk": chunk}, [6])
+    shift_objects(td, 0.1, generator=torch.Generator().manual_seed(0))
+    e = td["observation", "extra"]
+    moved = e["vertices"].reshape(6, 3, 3) - verts
+    assert moved.abs().sum() > 0
+    assert torch.allclose(moved, moved[:, :1].expand(6, 3, 3), atol=1e-6)  # one shift for the shape
+    assert torch.allclose(td["action_chunk"][:, 0, :3] - chunk[:, 0, :3], moved[:, 0], atol=1e-6)
+    assert torch.allclose(e["tcp_to_verts_pos"], (e["vertices"].reshape(6, 3, 3) - tcp).reshape(6, 9), atol=1e-6)

@@ -2,7 +2,8 @@
 relative to a frame the observation itself holds.
 
 Frames are the observation's pose-valued state entries (``extra/*_pose``: object, goal, tcp
-poses; ``extra/*_pos``: goal positions, with the world's rotation), plus the world frame.
+poses; ``extra/*_pos``: goal positions, with the world's rotation; each point of a point set,
+``extra/vertices``: a drawn shape's corners, with the world's rotation), plus the world frame.
 Each of them has its own token in the encoder's output, so the head needs no parameter per
 frame and a new task's frames (``peg_pose``, ``box_hole_pose``) are usable at once. For each
 of its ``K`` key poses the head chooses:
@@ -83,6 +84,25 @@ def is_frame_entry(key: tuple[str, ...], numel: int) -> bool:
     return name.endswith("_pos") and numel == 3 and "_to_" not in name
 
 
+def is_point_set(key: tuple[str, ...], numel: int) -> bool:
+    """A list of absolute 3-D points: ``extra/vertices`` or ``extra/<x>_vertices`` / ``_points``
+    (``3 k`` numbers; ManiSkill's drawing tasks list the shape's vertices so). Each point is a
+    position frame of its own, as a visible point is for RVT's heatmap."""
+    if len(key) < 2 or key[0] != "extra" or numel < 3 or numel % 3:
+        return False
+    name = key[-1]
+    return name == "vertices" or name.endswith(("_vertices", "_points"))
+
+
+def point_code(index: int, width: int) -> torch.Tensor:
+    """A fixed code ``[width]`` told apart by a point's index in its set: added to the pointer
+    key of that point's frame (the points share one entry, so one name token). Fixed rather
+    than learned, so policies trained before point sets existed load unchanged."""
+    freqs = torch.exp(-math.log(100.0) * torch.arange(width // 2) / max(1, width // 2))
+    code = torch.cat([torch.sin((index + 1) * freqs), torch.cos((index + 1) * freqs)])
+    return torch.nn.functional.pad(code, (0, width - len(code)))
+
+
 def refuse_cameras() -> None:
     """Key poses from camera observations need a head over image heatmaps (RVT's), not built."""
     raise NotImplementedError("the key-pose head reads its frames from state entries; camera "
@@ -98,6 +118,11 @@ class FrameLayout:
     token_index: list[int]  # among the observation tokens
     full_pose: list[bool]  # 7-number pose (else a position with the world's rotation)
     num_tokens: int  # observation tokens in all
+    point: list[int] | None = None  # a point set's frame: the point's index in its entry (else -1)
+
+    def __post_init__(self):
+        if self.point is None:
+            self.point = [-1] * len(self.keys)
 
 
 def frame_layout(observation: TensorDictBase, max_entry_dim: int) -> FrameLayout:
@@ -105,7 +130,7 @@ def frame_layout(observation: TensorDictBase, max_entry_dim: int) -> FrameLayout
     obs = observation.exclude(*IMAGE_GROUPS)
     if len(obs.keys()) != len(observation.keys()):
         refuse_cameras()
-    keys, index, full, pos = [], [], [], 0
+    keys, index, full, point, pos = [], [], [], [], 0
     for key in sorted(obs.keys(include_nested=True, leaves_only=True)):
         key = (key,) if isinstance(key, str) else tuple(key)
         value = obs.get(key)
@@ -114,15 +139,24 @@ def frame_layout(observation: TensorDictBase, max_entry_dim: int) -> FrameLayout
             keys.append(key)
             index.append(pos)
             full.append(numel == 7)
+            point.append(-1)
+        elif is_point_set(key, numel):
+            for j in range(numel // 3):
+                keys.append(key)
+                index.append(pos)
+                full.append(False)
+                point.append(j)
         pos += len(token_names(key, numel, max_entry_dim))
-    return FrameLayout(keys, index, full, pos)
+    return FrameLayout(keys, index, full, pos, point)
 
 
 def _frame_poses(observation: TensorDictBase, layout: FrameLayout) -> torch.Tensor:
     """``[*B, F, 7]`` world poses of the frames (a position gets the identity rotation)."""
     poses = []
-    for key, full in zip(layout.keys, layout.full_pose):
+    for key, full, j in zip(layout.keys, layout.full_pose, layout.point):
         value = observation.get(key).float()
+        if j >= 0:
+            value = value[..., 3 * j : 3 * j + 3]
         if not full:
             value = torch.cat([value, value.new_tensor([1.0, 0, 0, 0]).expand(*value.shape[:-1], 4)], -1)
         else:
@@ -293,6 +327,9 @@ class KeyPoseHead(ChunkHead):
         aligned = torch.cat([frames[..., full, :3], world[..., 3:].expand(*batch, len(full), 4)], -1)
         ref = torch.cat([world, frames, aligned], -2)  # [*B, F1, 7]
         frame_keys = self.frame_key(tokens)
+        if any(j >= 0 for j in layout.point):  # a point set's frames share its name token
+            codes = torch.stack([point_code(j, c) if j >= 0 else torch.zeros(c) for j in layout.point])
+            frame_keys = frame_keys + codes.to(frame_keys)
         keys = torch.cat([self.world_key.expand(*batch, 1, c), frame_keys,
                           frame_keys[..., full, :] + self.aligned_key], -2)
         query = self.frame_query(h).reshape(*batch, k, c)
@@ -413,5 +450,6 @@ def keypose_errors(candidates: torch.Tensor, target: torch.Tensor, rot_weight: f
 
 
 __all__ = ["KEYPOSE_TEMPLATE_PARAMS", "KeyPoseHead", "frame_layout", "held_objects", "is_frame_entry",
+           "is_point_set", "point_code",
            "joint_candidates", "joint_logp",
            "keypose_errors", "pose_distance"]

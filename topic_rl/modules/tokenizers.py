@@ -45,7 +45,8 @@ ARM_JOINTS = 7  # Panda: agent/qpos holds 7 arm joints, then the 2 fingers
 
 def tcp_relative(observation: TensorDictBase) -> TensorDictBase:
     """``observation`` seen from the gripper: each frame entry's position
-    (:func:`~topic_rl.modules.keypose_head.is_frame_entry`) minus the tcp's; the tcp keeps its
+    (:func:`~topic_rl.modules.keypose_head.is_frame_entry`, and each point of a point set)
+    minus the tcp's; the tcp keeps its
     height and rotation, its x and y become 0; ``agent/qpos`` keeps the fingers, its arm
     joints (which hold where the arm is) become 0. A translation of the whole scene over the
     table leaves the result unchanged. Rotations, velocities and relative vectors are kept.
@@ -58,7 +59,10 @@ def tcp_relative(observation: TensorDictBase) -> TensorDictBase:
         >>> tcp_relative(obs)["extra", "goal_pos"]
         tensor([[0.3000, 0.0000, 0.0000]])
     """
-    from topic_rl.modules.keypose_head import is_frame_entry  # (keypose_head imports this module)
+    from topic_rl.modules.keypose_head import (  # (keypose_head imports this module)
+        is_frame_entry,
+        is_point_set,
+    )
 
     if TCP_KEY not in observation.keys(include_nested=True):
         raise KeyError("positions='tcp' needs extra/tcp_pose in the observation (state_dict mode)")
@@ -71,6 +75,9 @@ def tcp_relative(observation: TensorDictBase) -> TensorDictBase:
             out.set(key, torch.cat([torch.zeros_like(value[..., :2]), value[..., 2:]], -1))
         elif value.dim() > observation.batch_dims and is_frame_entry(key, value.shape[-1]):
             out.set(key, torch.cat([value[..., :3] - tcp, value[..., 3:]], -1))
+        elif value.dim() > observation.batch_dims and is_point_set(key, value.shape[-1]):
+            points = value.unflatten(-1, (-1, 3)) - tcp.unsqueeze(-2).to(value.dtype)
+            out.set(key, points.flatten(-2))
         elif key == ("agent", "qpos"):
             out.set(key, torch.cat([torch.zeros_like(value[..., :ARM_JOINTS]), value[..., ARM_JOINTS:]], -1))
     return out

@@ -41,7 +41,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.objectives import LossModule
 
-from topic_rl.modules.keypose_head import KeyPoseHead, is_frame_entry, joint_logp, keypose_errors
+from topic_rl.modules.keypose_head import (
+    KeyPoseHead,
+    is_frame_entry,
+    is_point_set,
+    joint_logp,
+    keypose_errors,
+)
 from topic_rl.modules.policy import split_at_head
 
 ACTION_KEY = "action_chunk"
@@ -134,9 +140,21 @@ def translate_scene(td: TensorDictBase, scale: float, generator: torch.Generator
         numel = value.reshape(*batch, -1).shape[-1]
         if is_frame_entry(key, numel):
             obs.set(key, torch.cat([value[..., :3] + shift.to(value.dtype), value[..., 3:]], -1))
+        elif is_point_set(key, numel):
+            obs.set(key, (value.unflatten(-1, (-1, 3)) + shift.unsqueeze(-2).to(value.dtype)).flatten(-2))
     td.set("observation", obs)
     target = td.get(ACTION_KEY)
     td.set(ACTION_KEY, torch.cat([target[..., :3] + shift.unsqueeze(-2), target[..., 3:]], -1))
+
+
+def _moved_name(moved: dict, name: str) -> str | None:
+    """The moved entry a ``<a>_to_<b>_pos`` part names: itself, or the one entry it abbreviates
+    (ManiSkill's ``tcp_to_verts_pos`` is to ``vertices``)."""
+    if name in moved:
+        return name
+    stem = name.rstrip("s")
+    found = [m for m in moved if m.startswith(stem)]
+    return found[0] if len(found) == 1 else None
 
 
 def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
@@ -166,18 +184,26 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
 
     obs = td.get("observation")
     batch = obs.batch_size
-    keys = []
+    keys = []  # (entry, point index in a point set or -1)
     for key in obs.keys(include_nested=True, leaves_only=True):
         key = (key,) if isinstance(key, str) else tuple(key)
-        if key != TCP_KEY and is_frame_entry(key, obs.get(key).reshape(*batch, -1).shape[-1]):
-            keys.append(key)
+        numel = obs.get(key).reshape(*batch, -1).shape[-1]
+        if key != TCP_KEY and is_frame_entry(key, numel):
+            keys.append((key, -1))
+        elif is_point_set(key, numel):
+            keys += [(key, j) for j in range(numel // 3)]
     if not keys or TCP_KEY not in obs.keys(include_nested=True):
         return
-    pos = torch.stack([obs.get(k)[..., :3] for k in keys], -2)  # [*B, E, 3]
+    pos = torch.stack([obs.get(k)[..., :3] if j < 0 else obs.get(k)[..., 3 * j : 3 * j + 3]
+                       for k, j in keys], -2)  # [*B, E, 3]
     tcp = obs.get(TCP_KEY)[..., :3]
     target = td.get(ACTION_KEY)  # [*B, K, 8]
-    # groups: entries within `radius` of each other move together (closure by repeated spread)
+    # groups: entries within `radius` of each other move together (closure by repeated spread),
+    # and a point set's points with each other (a shape keeps its form)
     near = (pos[..., :, None, :] - pos[..., None, :, :]).norm(dim=-1) < radius  # [*B, E, E]
+    entry = [k for k, _ in keys]
+    same = torch.tensor([[a == b and i >= 0 for a, (b, i) in zip(entry, keys)] for a in entry])
+    near = near | same
     group = near.float()
     for _ in range(len(keys)):
         group = ((group @ near.float()) > 0).float()
@@ -195,19 +221,34 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
     stays = torch.einsum("...ij,...j->...i", group.float(), (held | blocked).float()) > 0
     shift = shift * (~stays)[..., None].to(shift.dtype)
     obs = obs.clone(False)
-    moved = {}
-    for i, key in enumerate(keys):
+    moved, points = {}, {}
+    for i, (key, j) in enumerate(keys):
+        if j >= 0:  # a point set's points, written back together below
+            points.setdefault(key, []).append(pos[..., i, :] + shift[..., i, :])
+            continue
         value = obs.get(key)
         moved[key[-1].rsplit("_", 1)[0]] = pos[..., i, :] + shift[..., i, :]
         obs.set(key, torch.cat([value[..., :3] + shift[..., i, :].to(value.dtype), value[..., 3:]], -1))
+    for key, new in points.items():
+        new = torch.stack(new, -2)  # [*B, k, 3]
+        obs.set(key, new.flatten(-2).to(obs.get(key).dtype))
+        moved[key[-1]] = new
     moved["tcp"] = tcp
     for key in list(obs.keys(include_nested=True, leaves_only=True)):
         key = (key,) if isinstance(key, str) else tuple(key)
         name = key[-1]
         if key[0] == "extra" and name.endswith("_pos") and "_to_" in name:
-            a, b = name[: -len("_pos")].split("_to_", 1)
-            if a in moved and b in moved:
-                obs.set(key, (moved[b] - moved[a]).to(obs.get(key).dtype))
+            a, b = (_moved_name(moved, n) for n in name[: -len("_pos")].split("_to_", 1))
+            if a is not None and b is not None:
+                va, vb = moved[a], moved[b]
+                if vb.dim() > va.dim():  # to each point of a set (tcp_to_verts_pos)
+                    va = va.unsqueeze(-2)
+                elif va.dim() > vb.dim():
+                    vb = vb.unsqueeze(-2)
+                old = obs.get(key)
+                vec = vb - va
+                if vec.numel() == old.numel():
+                    obs.set(key, vec.reshape(old.shape).to(old.dtype))
     td.set("observation", obs)
     target_shift = torch.gather(shift, -2, anchor[..., None].expand(*anchor.shape, 3))  # [*B, K, 3]
     td.set(ACTION_KEY, torch.cat([target[..., :3] + target_shift.to(target.dtype), target[..., 3:]], -1))

@@ -134,6 +134,8 @@ tasks:
     env_id: StackPyramid-v1
     split: base
     max_episode_steps: 400
+    keyframes: path_error      # the first cube is pushed along a turning path with closed fingers: PerAct's
+                               # stops replay 1/20, waypoints within 5 mm of the path 5/10 (BENCHMARKS.md)
     instruction: stack the three cubes into a pyramid
     paraphrases:
       - build a pyramid out of the three blocks

@@ -45,11 +45,23 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        diffusion_sample_steps=cfg.policy.get("diffusion_sample_steps", 10),
                        dropout=cfg.policy.get("dropout", 0.0),
                        positions=cfg.policy.get("positions", "world"),
+                       # a run's config from before the option (no key) read them
+                       joint_velocities=_joint_velocities(cfg.policy.get("joint_velocities", True), action),
                        action=action, keypose_prototypes=cfg.policy.get("keypose_prototypes", 64),
                        keypose_anchors=cfg.policy.get("keypose_anchors", True),
                        keypose_templates=cfg.policy.get("keypose_templates", "all"),
                        keypose_offsets=cfg.policy.get("keypose_offsets", "mix"),
                        keypose_min_move=_min_move(cfg.policy.get("keypose_min_move")))
+
+
+def _joint_velocities(value, action: str) -> bool:
+    """``policy.joint_velocities``: null reads them for dense actions (the controller's state)
+    and not for key poses (queried where the executor has settled the arm: BENCHMARKS.md)."""
+    if value is None:
+        return action != "keypose"
+    if not isinstance(value, bool):
+        raise ValueError(f"policy.joint_velocities must be true, false or null, got {value!r}")
+    return value
 
 
 def _min_move(value):

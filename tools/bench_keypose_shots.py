@@ -51,6 +51,9 @@ def main(argv=None) -> int:
     parser.add_argument("--positions", default="tcp", choices=["world", "tcp"],
                         help="the state tokenizer's positions (tcp: the scene seen from the gripper)")
     parser.add_argument("--offsets", default="choose", choices=["mix", "choose"])
+    parser.add_argument("--joint-velocities", action="store_true",
+                        help="the state tokenizer reads agent/qvel (the recipes' key-pose default reads "
+                             "them as zeros: policy.joint_velocities)")
     parser.add_argument("--min-move", type=float, nargs=2, default=[0.005, 0.05], metavar=("METRES", "RADIANS"),
                         help="pass over candidates this close to the current tcp pose")
     parser.add_argument("--no-min-move", dest="min_move", action="store_const", const=None,
@@ -105,6 +108,7 @@ def main(argv=None) -> int:
     torch.manual_seed(args.seed)
     policy = make_policy(suite.instructions, encoder, [], action_dim=suite.action_dim, horizon=1,
                          action="keypose", obs_noise=args.obs_noise, positions=args.positions,
+                         joint_velocities=args.joint_velocities,
                          keypose_offsets=args.offsets,
                          keypose_min_move=tuple(args.min_move) if args.min_move else None)
     if args.load_policy:
@@ -138,7 +142,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "samples": args.samples, "steps": args.steps,
-           "positions": args.positions, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
+           "positions": args.positions, "joint_velocities": args.joint_velocities, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
            "refine_held": args.refine_held, "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")

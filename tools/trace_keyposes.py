@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", required=True, help="a state dict from bench_keypose_shots.py --save-policy")
     parser.add_argument("--object", default="obj_pose", help="the extra/<entry> whose pose is printed")
     parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--joint-velocities", action="store_true",
+                        help="as bench_keypose_shots.py's flag of the run that wrote --policy")
     args = parser.parse_args(argv)
 
     from topic_rl.envs import load_suite
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
     task = suite.task(args.task)
     policy = make_policy(suite.instructions, FrozenTextEncoder(), [], action_dim=suite.action_dim, horizon=1,
                          action="keypose", obs_noise=0.1, positions="tcp", keypose_offsets="choose",
-                         keypose_min_move=(0.005, 0.05))
+                         keypose_min_move=(0.005, 0.05), joint_velocities=args.joint_velocities)
     policy.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=1, backend="serial",
                                             steps_per_chunk=1, temporal_ensemble=False, action="keypose",

@@ -19,6 +19,7 @@ policy:
   keypose_offsets: choose  # keypose: choose (one template per key pose, its own gripper) | mix (a blend of prototypes): BENCHMARKS.md
   keypose_min_move: [0.005, 0.05]  # keypose: pass over a first key pose this close (m, rad) to the current tcp pose with the gripper unchanged (null: never)
   positions: tcp         # tcp: the state tokenizer sees frame positions relative to the tcp (translation-invariant choices) | world
+  joint_velocities: null   # read agent/qvel: null = not for keypose (each query sees a settled arm, demos pass their key frames moving: BENCHMARKS.md, the diagonal), yes for dense | true | false
   horizon: 16            # dense: H, actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
   max_tokens: 16         # m: language tokens per instruction
   max_entry_dim: 32

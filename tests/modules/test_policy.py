@@ -104,6 +104,22 @@ def test_draw_svg_observation_tokenizes(encoder):
     assert tokens.shape == (n_tokens, 16) and mask.all() and torch.isfinite(tokens).all()
 
 
+@pytest.mark.parametrize("positions", ["world", "tcp"])
+def test_without_joint_velocities_the_tokens_do_not_depend_on_qvel(encoder, positions):
+    obs = TensorDict({"agent": {"qpos": torch.randn(2, 9), "qvel": torch.randn(2, 9)},
+                      "extra": {"tcp_pose": torch.randn(2, 7), "goal_pos": torch.randn(2, 3)}}, [2])
+    moving = obs.clone()
+    moving["agent", "qvel"] = torch.randn(2, 9) * 3
+    for joint_velocities in (True, False):
+        torch.manual_seed(0)
+        tok = StateDictTokenizer(16, max_entry_dim=32, positions=positions, joint_velocities=joint_velocities)
+        tok.register_observations([obs], encoder)
+        tok.fit_normalization([obs])
+        same = torch.allclose(tok(obs)[0], tok(moving)[0])
+        assert same == (not joint_velocities)
+    assert not torch.equal(obs["agent", "qvel"], torch.zeros(2, 9))  # the caller's entry is not written
+
+
 def test_prompt_tokens_change_the_output():
     torch.manual_seed(0)
     mvte = MultiViewTransformer(width=16, depth=1, heads=2)

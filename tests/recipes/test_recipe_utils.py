@@ -43,3 +43,27 @@ def test_a_removed_policy_option_is_refused_by_name(tiny_suite):
     cfg.policy.state_value_mixing = "film"  # what `+policy.state_value_mixing=film` sets
     with pytest.raises(ValueError, match="policy.state_value_mixing was removed"):
         make_cfg_policy(cfg, tiny_suite, encoder=None)
+
+
+def test_joint_velocities_default_to_what_each_action_space_needs(tiny_suite):
+    import pytest
+    from utils import make_cfg_policy
+
+    from topic_rl.modules.text import FrozenTextEncoder
+    from topic_rl.modules.tokenizers import StateDictTokenizer
+
+    encoder = FrozenTextEncoder()
+    cfg = OmegaConf.load(Path(__file__).resolve().parents[2] / "recipes" / "config" / "base.yaml")
+    cfg.policy.update(width=16, depth=1, horizon=4)
+    assert cfg.policy.joint_velocities is None
+
+    def read(action, value=None):
+        cfg.policy.update(action=action, joint_velocities=value)
+        policy = make_cfg_policy(cfg, tiny_suite, encoder=encoder)
+        return next(m for m in policy.modules() if isinstance(m, StateDictTokenizer)).joint_velocities
+
+    # key poses are queried where the executor has settled the arm; a dense controller needs them
+    assert read("keypose") is False and read("dense") is True
+    assert read("keypose", True) is True
+    with pytest.raises(ValueError, match="policy.joint_velocities must be true, false or null"):
+        read("keypose", "no")

@@ -59,6 +59,7 @@ def make_policy(
     diffusion_sample_steps: int = 10,
     dropout: float = 0.0,
     positions: str = "world",
+    joint_velocities: bool = True,
     action: str = "dense",
     keypose_prototypes: int = 64,
     keypose_anchors: bool | str = True,
@@ -78,7 +79,8 @@ def make_policy(
     :class:`DiffusionChunkHead` (``diffusion_steps`` noise levels in training,
     ``diffusion_sample_steps`` DDIM steps per query). ``dropout`` is the MVTE's dropout rate
     (attention and feed-forward, training only). ``positions`` is the state tokenizer's
-    ``positions`` (``"world"``, or ``"tcp"``: the scene seen from the gripper).
+    ``positions`` (``"world"``, or ``"tcp"``: the scene seen from the gripper);
+    ``joint_velocities=False`` makes it read ``agent/qvel`` as zeros.
 
     ``action="keypose"`` makes the head a :class:`~topic_rl.modules.keypose_head.KeyPoseHead`:
     ``action_chunk`` is then the next ``horizon`` key poses ``[*B, K, 8]`` (tcp world pose and
@@ -103,7 +105,7 @@ def make_policy(
         tokenizer.state.register_names(state_entries, encoder)
     else:
         tokenizer = StateDictTokenizer(width, max_entry_dim, obs_noise=obs_noise,
-                                       positions=positions)
+                                       positions=positions, joint_velocities=joint_velocities)
         tokenizer.register_names(state_entries, encoder)
         tokenizer.return_name_tokens = action == "keypose"
     mvte_in = [("language", "tokens"), ("language", "mask"), ("obs_tokens", "tokens"),

@@ -40,6 +40,7 @@ from torch import nn
 TEXT_DIM = 384  # all-MiniLM-L6-v2
 POSITIONS = ("world", "tcp")
 TCP_KEY = ("extra", "tcp_pose")
+QVEL_KEY = ("agent", "qvel")
 ARM_JOINTS = 7  # Panda: agent/qpos holds 7 arm joints, then the 2 fingers
 
 
@@ -110,14 +111,19 @@ class StateDictTokenizer(nn.Module):
             only (a regulariser against compounding errors in closed loop); 0 disables it.
         positions: ``"world"``: values as observed; ``"tcp"``: frame positions relative to
             the tcp (:func:`tcp_relative`), in training, normalisation and inference alike.
+        joint_velocities: ``False``: ``agent/qvel`` reads as zeros, in training and inference
+            alike. A key-pose policy is queried where the executor has settled the arm, while a
+            demo passes through its key frames moving: from one demo the velocities tell its
+            phases apart, and a settled arm then looks like the demo's still start.
     """
 
     def __init__(self, width: int, max_entry_dim: int = 32, text_dim: int = TEXT_DIM,
-                 obs_noise: float = 0.0, positions: str = "world"):
+                 obs_noise: float = 0.0, positions: str = "world", joint_velocities: bool = True):
         super().__init__()
         if positions not in POSITIONS:
             raise ValueError(f"positions must be one of {POSITIONS}, got {positions!r}")
         self.positions = positions
+        self.joint_velocities = joint_velocities
         self.max_entry_dim = max_entry_dim
         self.obs_noise = obs_noise
         self.value_proj = nn.Linear(max_entry_dim, width)
@@ -198,8 +204,13 @@ class StateDictTokenizer(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _seen(self, observation: TensorDictBase) -> TensorDictBase:
-        """The observation as this tokenizer reads it (``positions``)."""
-        return tcp_relative(observation) if self.positions == "tcp" else observation
+        """The observation as this tokenizer reads it (``positions``, ``joint_velocities``)."""
+        seen = tcp_relative(observation) if self.positions == "tcp" else observation
+        if not self.joint_velocities and QVEL_KEY in seen.keys(include_nested=True):
+            if seen is observation:
+                seen = observation.copy()  # a shallow copy: the caller's entries are not written
+            seen.set(QVEL_KEY, torch.zeros_like(seen.get(QVEL_KEY)))
+        return seen
 
     def _tokens_of(self, key, value: torch.Tensor, batch_dims: int) -> list[tuple[str, torch.Tensor]]:
         """``[(token name, zero-padded values [*B, max_entry_dim])]`` of one entry."""

@@ -93,3 +93,20 @@ def test_a_point_set_moves_as_one_shape_with_its_relative_vectors():
     assert torch.allclose(moved, moved[:, :1].expand(6, 3, 3), atol=1e-6)  # one shift for the shape
     assert torch.allclose(td["action_chunk"][:, 0, :3] - chunk[:, 0, :3], moved[:, 0], atol=1e-6)
     assert torch.allclose(e["tcp_to_verts_pos"], (e["vertices"].reshape(6, 3, 3) - tcp).reshape(6, 9), atol=1e-6)
+
+
+def test_an_object_beside_a_point_set_gets_its_own_shift():
+    """Only a point set's own points are one shape: an object elsewhere moves on its own."""
+    quat = torch.tensor([1.0, 0, 0, 0])
+    verts = torch.tensor([[0.1, 0.0, 0.02], [0.3, 0.0, 0.02], [0.2, 0.2, 0.02]])
+    extra = {"tcp_pose": torch.cat([torch.tensor([0.0, 0, 0.3]), quat]).expand(16, 7),
+             "vertices": verts.flatten().expand(16, 9),
+             "obj_pose": torch.cat([torch.tensor([-0.2, -0.2, 0.02]), quat]).expand(16, 7)}
+    chunk = torch.cat([verts[0] + torch.tensor([0, 0, 0.05]), quat, torch.ones(1)]).expand(16, 1, 8)
+    td = TensorDict({"observation": {"extra": extra}, "action_chunk": chunk}, [16])
+    shift_objects(td, 0.1, generator=torch.Generator().manual_seed(0))
+    e = td["observation", "extra"]
+    shape_shift = e["vertices"].reshape(16, 3, 3)[:, 0] - verts[0]
+    obj_shift = e["obj_pose"][:, :3] - torch.tensor([-0.2, -0.2, 0.02])
+    assert obj_shift.abs().sum() > 0 and shape_shift.abs().sum() > 0
+    assert not torch.allclose(shape_shift, obj_shift, atol=1e-4)

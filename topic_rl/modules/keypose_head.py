@@ -44,6 +44,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -94,6 +95,7 @@ def is_point_set(key: tuple[str, ...], numel: int) -> bool:
     return name == "vertices" or name.endswith(("_vertices", "_points"))
 
 
+@functools.lru_cache(maxsize=256)
 def point_code(index: int, width: int) -> torch.Tensor:
     """A fixed code ``[width]`` told apart by a point's index in its set: added to the pointer
     key of that point's frame (the points share one entry, so one name token). Fixed rather
@@ -101,6 +103,13 @@ def point_code(index: int, width: int) -> torch.Tensor:
     freqs = torch.exp(-math.log(100.0) * torch.arange(width // 2) / max(1, width // 2))
     code = torch.cat([torch.sin((index + 1) * freqs), torch.cos((index + 1) * freqs)])
     return torch.nn.functional.pad(code, (0, width - len(code)))
+
+
+@functools.lru_cache(maxsize=64)
+def point_codes(points: tuple[int, ...], width: int) -> torch.Tensor:
+    """The codes ``[F, width]`` of a layout's frames (zero for a frame outside a point set);
+    cached, as a layout repeats every batch."""
+    return torch.stack([point_code(j, width) if j >= 0 else torch.zeros(width) for j in points])
 
 
 def refuse_cameras() -> None:
@@ -328,8 +337,7 @@ class KeyPoseHead(ChunkHead):
         ref = torch.cat([world, frames, aligned], -2)  # [*B, F1, 7]
         frame_keys = self.frame_key(tokens)
         if any(j >= 0 for j in layout.point):  # a point set's frames share its name token
-            codes = torch.stack([point_code(j, c) if j >= 0 else torch.zeros(c) for j in layout.point])
-            frame_keys = frame_keys + codes.to(frame_keys)
+            frame_keys = frame_keys + point_codes(tuple(layout.point), c).to(frame_keys)
         keys = torch.cat([self.world_key.expand(*batch, 1, c), frame_keys,
                           frame_keys[..., full, :] + self.aligned_key], -2)
         query = self.frame_query(h).reshape(*batch, k, c)

@@ -35,6 +35,8 @@ Example:
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
@@ -157,6 +159,13 @@ def _moved_name(moved: dict, name: str) -> str | None:
     return found[0] if len(found) == 1 else None
 
 
+@functools.lru_cache(maxsize=64)
+def _same_point_set(keys: tuple[tuple[tuple[str, ...], int], ...]) -> torch.Tensor:
+    """``[E, E]``: whether two of ``keys`` (entry, point index) are points of one point set;
+    cached, as the entries repeat every batch."""
+    return torch.tensor([[a == b and i >= 0 for b, i in keys] for a, _ in keys])
+
+
 def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
                   generator: torch.Generator | None = None) -> None:
     """Move each sample's objects apart from each other: every group of frame entries (entries
@@ -201,8 +210,7 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
     # groups: entries within `radius` of each other move together (closure by repeated spread),
     # and a point set's points with each other (a shape keeps its form)
     near = (pos[..., :, None, :] - pos[..., None, :, :]).norm(dim=-1) < radius  # [*B, E, E]
-    entry = [k for k, _ in keys]
-    same = torch.tensor([[a == b and i >= 0 for a, (b, i) in zip(entry, keys)] for a in entry])
+    same = _same_point_set(tuple(keys))
     near = near | same
     group = near.float()
     for _ in range(len(keys)):

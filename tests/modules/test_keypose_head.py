@@ -304,3 +304,26 @@ def test_a_point_frames_prediction_moves_with_its_point():
     cand = dist["candidates"][0, 0, 0, corner, 0, :3]
     moved = head.distribution(features, mask, shifted)["candidates"][0, 0, 0, corner, 0, :3]
     assert torch.allclose(moved - cand, move, atol=1e-6)
+
+
+def test_each_task_gets_its_turn_at_the_templates():
+    """A task with many distinct key poses (a long push, waypoint by waypoint) does not take
+    every seeded template: the parts (one per task) seed in turn, so the task with few key
+    poses has each of them covered within the same budget."""
+    quat = torch.tensor([0.0, 1.0, 0.0, 0.0])
+
+    def part(offsets):  # one sample per key pose, the object at the origin
+        n = len(offsets)
+        obs = {"extra": {"tcp_pose": torch.cat([torch.tensor([0.0, 0, 0.3]), quat]).expand(n, 7),
+                         "obj_pose": torch.cat([torch.zeros(3), quat]).expand(n, 7)}}
+        chunk = torch.cat([offsets, quat.expand(n, 4), torch.ones(n, 1)], -1)[:, None]
+        return TensorDict({"observation": obs, "action_chunk": chunk}, [n])
+
+    many = part(torch.stack([torch.tensor([0.05 * i, 0.3, 0.0]) for i in range(20)]))
+    few = part(torch.tensor([[0.0, 0.0, 0.05], [0.0, 0.0, 0.15]]))
+    head = KeyPoseHead(width=32, prototypes=16, offsets="choose")  # 8 templates for the base
+    head.fit_targets([many, few])
+    templates = head.proto_pos[head.template_used]
+    for offset in few["action_chunk"][:, 0, :3]:
+        assert (templates - offset).norm(dim=-1).min() < 1e-6
+    assert head.template_used.sum() == 8

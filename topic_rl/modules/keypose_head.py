@@ -267,11 +267,12 @@ class KeyPoseHead(ChunkHead):
     def _seed_templates(self, parts: list[TensorDictBase], tolerance: float = 1.0) -> list[int]:
         """Seed free templates at the key poses of ``parts`` that no seeded template covers
         (``keypose_errors`` above ``tolerance``: 1 = 1 cm or about 0.5 rad; or the other
-        gripper command), by farthest-point
-        sampling, using at most half the free templates (later sessions keep the rest).
+        gripper command), by farthest-point sampling taken in turn over the parts (one part
+        per task: a task whose demos have many distinct key poses does not take the slots
+        of the others), using at most half the free templates (later sessions keep the rest).
         Deterministic; returns the templates seeded."""
-        offsets, grips = [], []
-        for td in parts:
+        offsets, grips, owner = [], [], []
+        for part, td in enumerate(parts):
             targets = td["action_chunk"].reshape(-1, td["action_chunk"].shape[-1]).float()
             layout = frame_layout(td["observation"], self.max_entry_dim)
             objects = [i for i, key in enumerate(layout.keys) if key != TCP_FRAME]
@@ -284,9 +285,10 @@ class KeyPoseHead(ChunkHead):
             nearest = rel.norm(dim=-1).argmin(-1)
             offsets.append(torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1))
             grips.append(targets[:, 7])
+            owner.append(torch.full((len(rel),), part))
         if not offsets:
             return []
-        offsets, grips = torch.cat(offsets), torch.cat(grips)
+        offsets, grips, owner = torch.cat(offsets), torch.cat(grips), torch.cat(owner)
         templates = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
         used = self.template_used.nonzero().flatten().tolist()
         free = (~self.template_used).nonzero().flatten().tolist()
@@ -299,11 +301,14 @@ class KeyPoseHead(ChunkHead):
         if used:  # how far each key pose is from the templates it could use
             gap = errors(templates[used][None], self.proto_gripper[used][None] > 0,
                          offsets[:, None], opens[:, None]).min(-1).values
-        seeded = []
+        seeded, turn = [], 0
         for slot in free[: max(1, len(free) // 2)]:
-            i = int(gap.argmax())
-            if gap[i] <= tolerance:
+            open_parts = owner[gap > tolerance].unique().tolist()
+            if not open_parts:
                 break
+            part = min((p for p in open_parts if p >= turn), default=open_parts[0])
+            turn = part + 1
+            i = int(torch.where(owner == part, gap, -1.0).argmax())
             self.proto_pos[slot] = offsets[i, :3]
             self.proto_rot[slot] = matrix_to_rotation_6d(quat_to_matrix(standardize(offsets[i, 3:])))
             self.proto_gripper[slot] = 2.0 if grips[i] > 0 else -2.0

@@ -21,6 +21,43 @@ def make_suite(name: str):
     return load_suite(path)
 
 
+def recipe_config(name: str = "fsail", overrides=()):
+    """The recipe config ``recipes/config/<name>.yaml`` as Hydra composes it (its defaults
+    list included) with ``overrides`` (Hydra's ``key=value`` syntax): what a tool that runs
+    "the recipes' policy" outside a recipe builds from, so it cannot drift from them."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
+        return compose(name, overrides=list(overrides))
+
+
+def read_policy_file(path, flag: str) -> dict:
+    """``{"policy": state dict, "fingerprint": settings or None}`` of a saved policy: a grid's
+    shared base ``policy.pt`` (a bare state dict), or ``recipes/base.py``'s training checkpoint
+    and ``tools/bench_keypose_shots.py --save-policy``'s file (both with the settings they were
+    trained under). ``flag`` names the option the path came from in the error."""
+    import sys
+
+    path = Path(path)
+    if not path.is_file():
+        sys.exit(f"{flag} {path}: no such file; pass a base session's policy.pt or a --save-policy file")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if isinstance(state, dict) and "policy" in state and "fingerprint" in state:
+        return {"policy": state["policy"], "fingerprint": state["fingerprint"]}
+    return {"policy": state, "fingerprint": None}
+
+
+def saved_policy_config(saved: dict | None, overrides=()):
+    """The FSAIL recipe's config with a saved policy's own settings (its ``fingerprint``, where
+    it has one) over its ``policy``, and ``overrides`` (``key=value``) over both."""
+    from omegaconf import OmegaConf
+
+    cfg = recipe_config("fsail")
+    if saved is not None and saved.get("fingerprint"):
+        cfg.policy = OmegaConf.merge(cfg.policy, saved["fingerprint"]["policy"])
+    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+
+
 def make_cfg_policy(cfg, suite, encoder, state_entries=()):
     """The plain policy of ``cfg.policy`` (state entries may be registered later, per session)."""
     from topic_rl.modules.policy import make_policy

@@ -26,10 +26,28 @@ import time
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
+
+
+def policy_overrides(args) -> list[str]:
+    """The recipe overrides the flags ask for (a flag left unset keeps the recipes' value)."""
+    out = [f"seed={args.seed}"]
+    for flag, key in (("samples", "keypose_samples"), ("obs_noise", "obs_noise"),
+                      ("positions", "positions"), ("offsets", "keypose_offsets")):
+        if getattr(args, flag) is not None:
+            out.append(f"policy.{key}={getattr(args, flag)}")
+    if args.joint_velocities:
+        out.append("policy.joint_velocities=true")
+    if args.min_move == "null":
+        out.append("policy.keypose_min_move=null")
+    elif args.min_move is not None:
+        out.append(f"policy.keypose_min_move=[{args.min_move[0]},{args.min_move[1]}]")
+    return out + list(args.override)
 
 
 def main(argv=None) -> int:
@@ -41,23 +59,26 @@ def main(argv=None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--samples", default="arrivals", choices=["arrivals", "all"])
-    parser.add_argument("--obs-noise", type=float, default=0.1)
+    parser.add_argument("--samples", default=None, choices=["arrivals", "all"],
+                        help="policy.keypose_samples (default: the recipes')")
+    parser.add_argument("--obs-noise", type=float, default=None, help="policy.obs_noise (default: the recipes')")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--shot-seed", type=int, default=None,
                         help="draw the shots as an FSAIL run with this seed draws them in the task's "
                              "session (default: the first demos)")
-    # the recipes' key-pose policy by default (recipes/config/fsail.yaml, policy.*)
-    parser.add_argument("--positions", default="tcp", choices=["world", "tcp"],
-                        help="the state tokenizer's positions (tcp: the scene seen from the gripper)")
-    parser.add_argument("--offsets", default="choose", choices=["mix", "choose"])
+    # the recipes' key-pose policy (recipes/config/fsail.yaml, policy.*) unless changed here
+    parser.add_argument("--positions", default=None, choices=["world", "tcp"],
+                        help="policy.positions (tcp: the scene seen from the gripper)")
+    parser.add_argument("--offsets", default=None, choices=["mix", "choose"], help="policy.keypose_offsets")
     parser.add_argument("--joint-velocities", action="store_true",
-                        help="the state tokenizer reads agent/qvel (the recipes' key-pose default reads "
-                             "them as zeros: policy.joint_velocities)")
-    parser.add_argument("--min-move", type=float, nargs=2, default=[0.005, 0.05], metavar=("METRES", "RADIANS"),
-                        help="pass over candidates this close to the current tcp pose")
-    parser.add_argument("--no-min-move", dest="min_move", action="store_const", const=None,
-                        help="never pass over a candidate")
+                        help="policy.joint_velocities=true (the recipes' key-pose default reads them as zeros)")
+    parser.add_argument("--min-move", type=float, nargs=2, default=None, metavar=("METRES", "RADIANS"),
+                        help="policy.keypose_min_move: pass over candidates this close to the current tcp pose")
+    parser.add_argument("--no-min-move", dest="min_move", action="store_const", const="null",
+                        help="policy.keypose_min_move=null: never pass over a candidate")
+    parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                        help="any other recipe setting in Hydra's syntax, e.g. policy.keypose_anchors=true "
+                             "(repeatable)")
     parser.add_argument("--object-shift", type=float, default=0.0,
                         help="each object's own random shift in training (metres; BCConfig.object_shift)")
     parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
@@ -76,9 +97,10 @@ def main(argv=None) -> int:
                         help="the executor's refine_held: corrections of a held object's pose per key pose")
     args = parser.parse_args(argv)
 
+    from utils import make_cfg_policy, make_targets, read_policy_file, saved_policy_config
+
     from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization
     from topic_rl.data.buffers import (
-        ActionTargets,
         SessionReplayBuffers,
         draw_shots,
         select_episodes,
@@ -88,7 +110,6 @@ def main(argv=None) -> int:
     from topic_rl.data.store import load_demos
     from topic_rl.envs import load_suite
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
-    from topic_rl.modules.policy import make_policy
     from topic_rl.modules.text import FrozenTextEncoder
 
     torch.set_num_threads(1)
@@ -100,32 +121,21 @@ def main(argv=None) -> int:
         session = 1 + suite.incremental_tasks.index(task) if task.split == "incremental" else 0
         episodes = draw_shots(task.num_demos, args.shots, args.shot_seed, session)
     demos = select_episodes(load_demos(demo_entry(task)), episodes)
-    buffers = SessionReplayBuffers(ActionTargets("keypose", 1, samples=args.samples),
-                                   action_dim=suite.action_dim, seed=args.seed)
+    saved = (read_policy_file(args.load_policy, "--load-policy") if args.load_policy
+             else read_policy_file(args.base_policy, "--base-policy") if args.base_policy else None)
+    cfg = saved_policy_config(saved, policy_overrides(args))
+    if cfg.policy.action != "keypose":
+        sys.exit(f"policy.action={cfg.policy.action}: this tool trains the key-pose policy")
+    buffers = SessionReplayBuffers(make_targets(cfg), action_dim=suite.action_dim, seed=args.seed)
     part = buffers.add_session(0, {task.name: demos}, {task.name: wording_ids(task, args.wordings)},
                                keyframe_rules={task.name: task.keyframes})
     encoder = FrozenTextEncoder()
-    torch.manual_seed(args.seed)
-    policy = make_policy(suite.instructions, encoder, [], action_dim=suite.action_dim, horizon=1,
-                         action="keypose", obs_noise=args.obs_noise, positions=args.positions,
-                         joint_velocities=args.joint_velocities,
-                         keypose_offsets=args.offsets,
-                         keypose_min_move=tuple(args.min_move) if args.min_move else None)
-    if args.load_policy:
-        path = Path(args.load_policy)
-        if not path.is_file():
-            sys.exit(f"--load-policy {path}: no such file; write one with --save-policy")
-        policy.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
-    elif args.base_policy:
-        path = Path(args.base_policy)
-        if not path.is_file():
-            sys.exit(f"--base-policy {path}: no such file; pass a shared base session's policy.pt")
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        if "optim" in state and "policy" in state:  # recipes/base.py's training checkpoint
-            state = state["policy"]
-        policy.load_state_dict(state)  # the tokenizer takes the base's registered entries with it
+    policy = make_cfg_policy(cfg, suite, encoder)
+    if saved is not None:  # the tokenizer takes the saved policy's registered entries with it
+        policy.load_state_dict(saved["policy"])
+    if args.base_policy and not args.load_policy:
         fit_normalization(policy, part, encoder, actions=False)
-    else:
+    elif not args.load_policy:
         fit_normalization(policy, part, encoder, actions=True)
     t0 = time.time()
     if not args.load_policy:
@@ -135,14 +145,17 @@ def main(argv=None) -> int:
     train_s = time.time() - t0
     if args.save_policy and not args.load_policy:
         Path(args.save_policy).parent.mkdir(parents=True, exist_ok=True)
-        torch.save(policy.state_dict(), args.save_policy)
+        torch.save({"policy": policy.state_dict(),
+                    "fingerprint": {"policy": OmegaConf.to_container(cfg.policy, resolve=True), "seed": cfg.seed}},
+                   args.save_policy)
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2, backend="serial",
                                             steps_per_chunk=1, temporal_ensemble=False, action="keypose",
                                             executor={"refine_held": args.refine_held}, progress=False))
     t0 = time.time()
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
-    out = {"task": task.name, "shots": args.shots, "samples": args.samples, "steps": args.steps,
-           "positions": args.positions, "joint_velocities": args.joint_velocities, "offsets": args.offsets, "min_move": args.min_move, "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
+    out = {"task": task.name, "shots": args.shots, "steps": args.steps,
+           "policy": OmegaConf.to_container(cfg.policy, resolve=True), "overrides": policy_overrides(args),
+           "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
            "refine_held": args.refine_held, "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")

@@ -3,8 +3,9 @@
 For each episode (the ones ``Evaluator.run_episodes`` plays for the task's first evaluation
 seeds): at every query, the tcp pose, an object's position and the direction of its x axis
 (a peg's long axis), and the key pose the policy sent (position, quaternion wxyz, gripper).
-The policy is built with ``tools/bench_keypose_shots.py``'s defaults (the recipes' key-pose
-policy) and loaded from a state dict that script wrote with ``--save-policy``.
+The policy is the recipes' key-pose policy with the settings the file was trained under
+(a ``tools/bench_keypose_shots.py --save-policy`` file, or a base session's ``policy.pt``),
+``--override`` over them.
 
     python tools/bench_keypose_shots.py --suite envs/mini.yaml --task LiftPegUpright --shots 1 \\
         --shot-seed 0 --object-shift 0.15 --save-policy outputs/trace/peg.pt
@@ -22,6 +23,8 @@ import torch
 
 import topic_rl  # noqa: F401  (Vulkan before sapien)
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+
 
 def _fmt(v: torch.Tensor) -> str:
     return "[" + ",".join(f"{x:.3f}" for x in v.tolist()) + "]"
@@ -31,29 +34,28 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", required=True)
     parser.add_argument("--task", required=True)
-    parser.add_argument("--policy", required=True, help="a state dict from bench_keypose_shots.py --save-policy")
+    parser.add_argument("--policy", required=True,
+                        help="a bench_keypose_shots.py --save-policy file or a base session's policy.pt")
     parser.add_argument("--object", default="obj_pose", help="the extra/<entry> whose pose is printed")
     parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--joint-velocities", action="store_true",
-                        help="as bench_keypose_shots.py's flag of the run that wrote --policy")
+    parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                        help="a recipe setting over the file's own, e.g. policy.keypose_min_move=null")
     args = parser.parse_args(argv)
+
+    from utils import make_cfg_policy, read_policy_file, saved_policy_config
 
     from topic_rl.envs import load_suite
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
-    from topic_rl.modules.policy import make_policy
     from topic_rl.modules.text import FrozenTextEncoder
     from topic_rl.poses import quat_to_matrix
 
     torch.set_num_threads(1)
-    path = Path(args.policy)
-    if not path.is_file():
-        sys.exit(f"--policy {path}: no such file; write one with bench_keypose_shots.py --save-policy")
     suite = load_suite(args.suite)
     task = suite.task(args.task)
-    policy = make_policy(suite.instructions, FrozenTextEncoder(), [], action_dim=suite.action_dim, horizon=1,
-                         action="keypose", obs_noise=0.1, positions="tcp", keypose_offsets="choose",
-                         keypose_min_move=(0.005, 0.05), joint_velocities=args.joint_velocities)
-    policy.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
+    saved = read_policy_file(args.policy, "--policy")
+    cfg = saved_policy_config(saved, args.override)
+    policy = make_cfg_policy(cfg, suite, FrozenTextEncoder())
+    policy.load_state_dict(saved["policy"])
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=1, backend="serial",
                                             steps_per_chunk=1, temporal_ensemble=False, action="keypose",
                                             progress=False))

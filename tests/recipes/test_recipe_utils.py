@@ -67,3 +67,26 @@ def test_joint_velocities_default_to_what_each_action_space_needs(tiny_suite):
     assert read("keypose", True) is True
     with pytest.raises(ValueError, match="policy.joint_velocities must be true, false or null"):
         read("keypose", "no")
+
+
+def test_tools_build_the_recipes_policy_with_a_saved_policys_own_settings(tmp_path):
+    """``tools/bench_keypose_shots.py`` and ``tools/trace_keyposes.py`` build their policy
+    from the FSAIL recipe's config (they once built make_policy's defaults, another head),
+    a saved policy's settings over it, the command line's over both."""
+    import pytest
+    from utils import read_policy_file, saved_policy_config
+
+    recipe = OmegaConf.load(Path(__file__).resolve().parents[2] / "recipes" / "config" / "fsail.yaml")
+    assert saved_policy_config(None).policy == recipe.policy
+    saved = {"policy": {}, "fingerprint": {"policy": {**recipe.policy, "keypose_anchors": "held"}, "seed": 0}}
+    torch.save(saved, tmp_path / "p.pt")
+    read = read_policy_file(tmp_path / "p.pt", "--policy")
+    assert saved_policy_config(read).policy.keypose_anchors == "held"
+    cfg = saved_policy_config(read, ["policy.keypose_anchors=true", "policy.keypose_min_move=null"])
+    assert cfg.policy.keypose_anchors is True and cfg.policy.keypose_min_move is None
+    torch.save({"w": torch.zeros(1)}, tmp_path / "bare.pt")  # a grid's shared base: a bare state dict
+    assert read_policy_file(tmp_path / "bare.pt", "--base-policy")["fingerprint"] is None
+    with pytest.raises(SystemExit, match="--policy .*missing.pt: no such file"):
+        read_policy_file(tmp_path / "missing.pt", "--policy")
+    with pytest.raises(Exception, match="keypose_anchor"):  # a misspelt setting is refused
+        saved_policy_config(None, ["policy.keypose_anchor=true"])

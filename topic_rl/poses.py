@@ -107,15 +107,19 @@ def matrix_to_euler_xyz(m: torch.Tensor) -> torch.Tensor:
 OPEN_WIDTH = 0.07  # the joints sum above this when open
 EMPTY_WIDTH = 0.005  # ... and below this when closed on nothing (PushCube's closed pusher)
 HOLD_RADIUS = 0.15  # m: a held object's frame lies this close to the tcp (a peg held at its end: 10 cm)
+PANDA_QPOS = 9  # 7 arm joints and the 2 fingers; a shorter qpos is a robot without fingers (panda_stick: 7)
 
 
 def held_objects(positions: torch.Tensor, tcp: torch.Tensor, qpos: torch.Tensor | None) -> torch.Tensor:
     """``[*B, N]``: which of the objects at ``positions [*B, N, 3]`` the Panda's fingers may
     hold: closed on something (the finger joints ``qpos[..., -2:]`` sum between
     ``EMPTY_WIDTH`` and ``OPEN_WIDTH``) and within ``HOLD_RADIUS`` of the tcp. Without the
-    finger joints, every object counts."""
+    joint state, every object counts; a robot without fingers (``qpos`` shorter than the
+    Panda's ``PANDA_QPOS``: the drawing tasks' stick) holds nothing."""
     near = (positions - tcp.unsqueeze(-2)).norm(dim=-1) < HOLD_RADIUS
     if qpos is None:
         return torch.ones_like(near)
+    if qpos.shape[-1] < PANDA_QPOS:  # its last two joints are the arm's, not fingers
+        return torch.zeros_like(near)
     width = qpos[..., -2:].sum(-1, keepdim=True)
     return near & (width > EMPTY_WIDTH) & (width < OPEN_WIDTH)

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -15,7 +17,7 @@ from topic_rl.modules.keypose_head import (
 from topic_rl.modules.policy import make_policy
 from topic_rl.modules.text import FrozenTextEncoder
 from topic_rl.objectives.keypose import KeyPoseLoss
-from topic_rl.poses import matrix_to_quat, rotation_6d_to_matrix
+from topic_rl.poses import matrix_to_quat, pose_inv, pose_mul, rotation_6d_to_matrix
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +53,9 @@ def test_held_anchors_allow_only_an_object_the_fingers_hold():
     qpos[2, -2:] = 0.04  # open
     held = held_objects(objects, tcp, qpos)
     assert held.tolist() == [[True, False], [False, False], [False, False]]
+    # a robot without fingers (panda_stick: 7 joints, the last two the arm's) holds nothing
+    stick = torch.full((3, 7), 0.01)
+    assert not held_objects(objects, tcp, stick).any()
     # in the head: the anchor pointer gives an object it cannot hold no probability
     head = KeyPoseHead(width=32, anchors="held")
     obs = _obs(batch=2)
@@ -327,3 +332,45 @@ def test_each_task_gets_its_turn_at_the_templates():
     for offset in few["action_chunk"][:, 0, :3]:
         assert (templates - offset).norm(dim=-1).min() < 1e-6
     assert head.template_used.sum() == 8
+
+
+def test_holding_anchors_move_the_held_object_to_where_the_demo_put_it():
+    """``anchors="holding"``: while the fingers hold an object the tcp is no candidate and a
+    template seeded from such a key pose is the object's target, so a different grip (the
+    object turned and shifted in the hand) still puts the object where the demo did."""
+    quat = torch.tensor([0.0, 1.0, 0.0, 0.0])  # the gripper pointing down
+    tcp = torch.cat([torch.tensor([0.1, 0.0, 0.1]), quat])
+    obj = torch.tensor([0.1, 0.0, 0.08, 1.0, 0, 0, 0])  # 2 cm below the tcp, in the hand
+    qpos = torch.zeros(1, 9)
+    qpos[0, -2:] = 0.02  # closed on a 4 cm cube
+    goal = torch.tensor([[0.3, 0.2, 0.2]])  # the template is seeded relative to the goal (nearest)
+    obs = TensorDict({"agent": {"qpos": qpos}, "extra": {"tcp_pose": tcp[None], "obj_pose": obj[None],
+                                                         "goal_pos": goal}}, [1])
+    target = torch.cat([torch.tensor([0.3, 0.2, 0.25]), quat, torch.tensor([-1.0])])  # keep holding it
+    part = TensorDict({"observation": obs, "action_chunk": target[None, None]}, [1])
+    head = KeyPoseHead(width=32, prototypes=4, offsets="choose", anchors="holding", templates="seeded")
+    head.fit_targets([part])
+    assert head.template_used.sum() == 1
+    layout = frame_layout(obs, 32)
+    features = torch.randn(1, 3 + layout.num_tokens, 32)
+    mask = torch.ones(1, 3 + layout.num_tokens, dtype=torch.bool)
+    dist = head.distribution(features, mask, obs)
+    assert dist["anchor_logp"].exp()[0, 0, 0] == 0 and not dist["tcp_allowed"].any()
+    # in this observation the seeded template with the object as anchor gives the demo's target
+    best = dist["candidates"][0, 0, 1, :, head.template_used.nonzero()[0, 0]]  # [F1, 7]
+    assert (best[:, :3] - target[:3]).norm(dim=-1).min() < 1e-5
+    # the object now sits 1 cm further down in the hand and turned about the tcp's axis
+    turned = torch.tensor([math.cos(0.2), 0.0, 0.0, math.sin(0.2)])
+    grip = obs.clone()
+    grip["extra", "obj_pose"] = torch.cat([obj[:3] - torch.tensor([0.0, 0.0, 0.01]), turned])[None]
+    dist = head.distribution(features, mask, grip)
+    cand = dist["candidates"][0, 0, 1, :, head.template_used.nonzero()[0, 0]]
+    # where each candidate tcp pose puts the object (tcp^-1 * object as it is now)
+    in_hand = pose_mul(pose_inv(grip["extra", "tcp_pose"][0]), grip["extra", "obj_pose"][0])
+    placed = pose_mul(cand, in_hand.expand_as(cand))
+    demo_placed = pose_mul(target[:7], pose_mul(pose_inv(tcp), obj))
+    assert (placed[:, :3] - demo_placed[:3]).norm(dim=-1).min() < 1e-5
+    # without an object in the hand the tcp is a candidate again
+    free = obs.clone()
+    free["agent", "qpos"][0, -2:] = 0.04
+    assert head.distribution(features, mask, free)["tcp_allowed"].all()

@@ -72,6 +72,7 @@ OFFSETS = ("choose", "mix")
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
 QPOS = ("agent", "qpos")
 TEMPLATES = ("all", "seeded")
+ANCHORS = ("held", "holding")  # besides True (any object) and False (the tcp only)
 
 
 def is_frame_entry(key: tuple[str, ...], numel: int) -> bool:
@@ -193,7 +194,11 @@ class KeyPoseHead(ChunkHead):
         hidden: width of the pooled-feature MLP.
         anchors: let the head move an object's frame rather than the tcp: ``True`` any
             object's, ``"held"`` only an object the fingers hold (closed on something, not on
-            nothing, and the object's frame within ``HOLD_RADIUS`` of the tcp), ``False`` never.
+            nothing, and the object's frame within ``HOLD_RADIUS`` of the tcp), ``"holding"``
+            the held object whenever there is one (the tcp is then no candidate, and templates
+            seeded from such a key pose are the held object's target, not the tcp's: the
+            target then follows the object as it now sits in the hand, a closed loop on it at
+            key-pose rate), ``False`` never.
         pool: ``"mean"`` | ``"attention"``, as :class:`ChunkHead`.
         offsets: ``"choose"``: one prototype per key pose | ``"mix"``: a convex mixture.
         min_move: ``(metres, radians)``: at inference, a candidate of the first key pose this
@@ -209,8 +214,8 @@ class KeyPoseHead(ChunkHead):
         super().__init__(width, horizon, KEYPOSE_DIM, pool)
         if offsets not in OFFSETS:
             raise ValueError(f"offsets must be one of {OFFSETS}, got {offsets!r}")
-        if not (isinstance(anchors, bool) or anchors == "held"):
-            raise ValueError(f"anchors must be one of (True, False, 'held'), got {anchors!r}")
+        if not (isinstance(anchors, bool) or anchors in ANCHORS):
+            raise ValueError(f"anchors must be one of (True, False, {', '.join(map(repr, ANCHORS))}), got {anchors!r}")
         if templates not in TEMPLATES:
             raise ValueError(f"templates must be one of {TEMPLATES}, got {templates!r}")
         self.templates = templates
@@ -279,6 +284,9 @@ class KeyPoseHead(ChunkHead):
             if not objects:
                 continue
             k = td["action_chunk"].shape[-2]
+            if self.anchors == "holding":  # a key pose sent holding something is the object's target
+                targets = self._held_targets(td["observation"], layout, targets.reshape(-1, k, targets.shape[-1]))
+                targets = targets.reshape(-1, targets.shape[-1])
             frames = _frame_poses(td["observation"], layout)[:, objects, :3]  # [N, F, 3]
             frames = frames.unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(objects), 3)
             rel = targets[:, None, :3] - frames  # [N*K, F, 3]: offsets with the world's axes
@@ -316,6 +324,29 @@ class KeyPoseHead(ChunkHead):
             seeded.append(slot)
             gap = torch.minimum(gap, errors(offsets[i][None], opens[i], offsets, opens))
         return seeded
+
+    @staticmethod
+    def _held_targets(observation: TensorDictBase, layout: FrameLayout, targets: torch.Tensor) -> torch.Tensor:
+        """``targets [N, K, 8]`` with each tcp target of a sample whose fingers hold an object
+        (the nearest held full-pose frame) replaced by where it puts that object, as the object
+        now sits in the hand: ``target * tcp^-1 * object``."""
+        if TCP_FRAME not in layout.keys:
+            return targets
+        poses = _frame_poses(observation, layout)  # [N, F, 7]
+        tcp_i = layout.keys.index(TCP_FRAME)
+        obj = [i for i, full in enumerate(layout.full_pose) if full and i != tcp_i]
+        qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
+        if not obj or qpos is None:
+            return targets
+        tcp = poses[:, tcp_i]
+        held = held_objects(poses[:, obj, :3], tcp[:, :3], qpos)  # [N, A]
+        dist = (poses[:, obj, :3] - tcp[:, None, :3]).norm(dim=-1).masked_fill(~held, float("inf"))
+        nearest = poses[:, obj][torch.arange(len(poses)), dist.argmin(-1)]  # [N, 7]
+        in_hand = pose_mul(pose_inv(tcp), nearest)[:, None].expand(-1, targets.shape[1], -1)
+        moved = pose_mul(targets[..., :7], in_hand)
+        out = targets.clone()
+        out[..., :7] = torch.where(held.any(-1)[:, None, None], moved, targets[..., :7])
+        return out
 
     def distribution(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                      names: torch.Tensor | None = None) -> dict:
@@ -363,12 +394,15 @@ class KeyPoseHead(ChunkHead):
         a_query = self.anchor_query(h).reshape(*batch, k, c)
         a_logits = a_query @ a_keys.transpose(-1, -2) / math.sqrt(c)  # [*B, K, A]
         qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
-        if obj and self.anchors == "held":
+        tcp_allowed = a_logits.new_ones(batch, dtype=torch.bool)
+        if obj and self.anchors in ANCHORS:
             # an object can be moved by moving the tcp only while the fingers hold it: a
             # policy that may anchor on a cube it has not grasped explains "stay where you
             # are" by the cube's frame and then moves the tcp as if it held the cube
             held = held_objects(frames[..., obj, :3], tcp[..., :3], qpos)  # [*B, A - 1]
-            held = torch.cat([torch.ones_like(held[..., :1]), held], -1)
+            if self.anchors == "holding" and qpos is not None:  # something held: it is what moves
+                tcp_allowed = ~held.any(-1)
+            held = torch.cat([tcp_allowed.unsqueeze(-1), held], -1)
             a_logits = a_logits.masked_fill(~held.unsqueeze(-2), -1e9)
         anchor_logp = torch.log_softmax(a_logits, -1)
 
@@ -397,7 +431,7 @@ class KeyPoseHead(ChunkHead):
         # the gripper: the chosen template's ([P]) or, for mixed offsets, the features' ([*B, K])
         gripper = self.proto_gripper if self.offsets == "choose" else self.gripper(h)
         return {"candidates": cand, "frame_logp": frame_logp, "anchor_logp": anchor_logp,
-                "offset_logp": offset_logp, "tcp": tcp, "gripper_logit": gripper,
+                "offset_logp": offset_logp, "tcp": tcp, "gripper_logit": gripper, "tcp_allowed": tcp_allowed,
                 "gripper_open": None if qpos is None else qpos[..., -2:].sum(-1) > OPEN_WIDTH,
                 "gripper_per_offset": self.offsets == "choose", "frames": ref, "anchor_target": anchor_target,
                 # indices among ref (the world is 0): the tcp's frames, and the frames that turn with an object

@@ -111,9 +111,10 @@ class KeyPoseLoss(LossModule):
             d[..., i] = d[..., i] + self.rotating_penalty / 0.01
         near = (dist["frame_logp"].exp() * d).sum(-1)
         loss_near = self.near_weight * (near * valid).sum() / denom
-        # prefer moving the tcp over moving an object
+        # prefer moving the tcp over moving an object, where the tcp is a candidate at all
         tcp_p = dist["anchor_logp"][..., 0].exp()
-        loss_anchor = self.anchor_weight * ((1 - tcp_p) * valid).sum() / denom
+        allowed = dist["tcp_allowed"].to(valid.dtype).unsqueeze(-1)  # [*B, 1]
+        loss_anchor = self.anchor_weight * ((1 - tcp_p) * valid * allowed).sum() / denom
 
         if dist["gripper_per_offset"]:  # in the pose mixture above; reported for the chosen ones
             loss_gripper = (grip_err * dist["offset_logp"].exp()).sum(-1)

@@ -13,7 +13,7 @@ policy:
   action: keypose        # keypose: the next key end-effector pose(s), reached by the executor (SPEC 2) | dense: H-step action chunks (the baseline)
   keyposes: 1            # K: key poses predicted per query (keypose; the executor reaches the first)
   keypose_prototypes: 64 # learned offsets the key-pose head mixes
-  keypose_anchors: holding  # keypose: the object frame the head moves instead of the tcp: holding (the held object whenever the fingers hold one: BENCHMARKS.md, "Anchoring the held object") | held (may, only an object the fingers hold) | true (any object) | false (the tcp only)
+  keypose_anchors: held  # keypose: the head may move an object frame instead of the tcp: held (only an object the fingers hold) | holding (the held object whenever there is one: better trained alone, no gain in the fsail15 base: BENCHMARKS.md, "Anchoring the held object") | true (any object) | false
   keypose_templates: seeded  # keypose, chosen offsets: the candidate templates: seeded (only those seeded from demos so far) | all
   keypose_samples: arrivals  # keypose: train on the observations the policy is queried from (arrivals) | all steps (docs/experiments/2026-12-18-superseded.md)
   keypose_offsets: choose  # keypose: choose (one template per key pose, its own gripper) | mix (a blend of prototypes): BENCHMARKS.md

@@ -77,7 +77,7 @@ def held_objects(ep, frames: list[int]) -> list:
     after it). The executor decides the same when the key pose is sent, after the previous one's
     gripper change."""
     from topic_rl.modules.keypose_head import QPOS, TCP_FRAME, frame_layout
-    from topic_rl.poses import held_objects as fingers_hold
+    from topic_rl.poses import nearest_held
 
     layout = frame_layout(ep["observation"][:1], max_entry_dim=32)
     objects = [k for k, full in zip(layout.keys, layout.full_pose) if full and k != TCP_FRAME]
@@ -90,11 +90,11 @@ def held_objects(ep, frames: list[int]) -> list:
             continue
         positions = torch.stack([sent.get(k)[:3] for k in objects]).float()
         tcp = sent.get(TCP_FRAME)[:3].float()
-        held = fingers_hold(positions, tcp, sent.get(QPOS).float())
-        if not bool(held.any()):
+        held, i = nearest_held(positions, tcp, sent.get(QPOS).float())
+        if not bool(held):
             out.append(None)
             continue
-        k = objects[int((positions - tcp).norm(dim=-1).masked_fill(~held, float("inf")).argmin())]
+        k = objects[int(i)]
         out.append((k, obs(i).get(k).float()))
     return out
 

@@ -123,3 +123,13 @@ def held_objects(positions: torch.Tensor, tcp: torch.Tensor, qpos: torch.Tensor 
         return torch.zeros_like(near)
     width = qpos[..., -2:].sum(-1, keepdim=True)
     return near & (width > EMPTY_WIDTH) & (width < OPEN_WIDTH)
+
+
+def nearest_held(positions: torch.Tensor, tcp: torch.Tensor, qpos: torch.Tensor | None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(held [*B], index [*B])``: whether the fingers hold any of the objects at
+    ``positions [*B, N, 3]`` (:func:`held_objects`), and which, the one nearest the tcp
+    (the executor's and the key-pose head's rule for "the object in the hand")."""
+    held = held_objects(positions, tcp, qpos)
+    dist = (positions - tcp.unsqueeze(-2)).norm(dim=-1).masked_fill(~held, float("inf"))
+    return held.any(-1), dist.argmin(-1)

@@ -52,9 +52,9 @@ from torchrl.envs import EnvBase
 
 from topic_rl.envs.maniskill import ManiSkillEnv
 from topic_rl.poses import (
-    held_objects,
     interpolate_pose,
     matrix_to_euler_xyz,
+    nearest_held,
     pose_distance,
     pose_inv,
     pose_mul,
@@ -247,12 +247,10 @@ class KeyPoseEnv(EnvBase):
         tcp = self.tcp_pose()
         poses = torch.stack([self._entry_pose(obs, k) for k in names])
         qpos = torch.as_tensor(obs["agent"]["qpos"]).reshape(-1).float()
-        held = held_objects(poses[:, :3], tcp[:3], qpos)
-        if not bool(held.any()):
+        held, i = nearest_held(poses[:, :3], tcp[:3], qpos)
+        if not bool(held):
             return None
-        dist = (poses[:, :3] - tcp[:3]).norm(dim=-1).masked_fill(~held, float("inf"))
-        i = int(dist.argmin())
-        return names[i], pose_mul(pose_inv(tcp), poses[i])
+        return names[int(i)], pose_mul(pose_inv(tcp), poses[int(i)])
 
     def _set_seed(self, seed: int | None) -> None:
         self.env._set_seed(seed)

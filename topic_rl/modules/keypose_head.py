@@ -59,6 +59,7 @@ from topic_rl.poses import (
     held_objects,
     matrix_to_quat,
     matrix_to_rotation_6d,
+    nearest_held,
     pose_inv,
     pose_mul,
     quat_to_matrix,
@@ -339,13 +340,12 @@ class KeyPoseHead(ChunkHead):
         if not obj or qpos is None:
             return targets
         tcp = poses[:, tcp_i]
-        held = held_objects(poses[:, obj, :3], tcp[:, :3], qpos)  # [N, A]
-        dist = (poses[:, obj, :3] - tcp[:, None, :3]).norm(dim=-1).masked_fill(~held, float("inf"))
-        nearest = poses[:, obj][torch.arange(len(poses)), dist.argmin(-1)]  # [N, 7]
+        held, nearest = nearest_held(poses[:, obj, :3], tcp[:, :3], qpos)  # [N], [N]
+        nearest = poses[:, obj][torch.arange(len(poses)), nearest]  # [N, 7]
         in_hand = pose_mul(pose_inv(tcp), nearest)[:, None].expand(-1, targets.shape[1], -1)
         moved = pose_mul(targets[..., :7], in_hand)
         out = targets.clone()
-        out[..., :7] = torch.where(held.any(-1)[:, None, None], moved, targets[..., :7])
+        out[..., :7] = torch.where(held[:, None, None], moved, targets[..., :7])
         return out
 
     def distribution(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,

@@ -64,9 +64,7 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
 
     if not suite.action_dim:
         raise ValueError(f"{suite.path}: the recipes need the suite's shared `action_dim`")
-    if "state_value_mixing" in cfg.policy:  # an option removed after it measured no gain
-        raise ValueError("policy.state_value_mixing was removed on 2026-12-17 (measured no gain: "
-                         "docs/experiments/2026-12-16-dense-chunks.md); drop it from the command")
+    check_removed_options(cfg.policy)
     action = cfg.policy.get("action", "dense")
     if action == "dense" and cfg.policy.get("head", "mlp") == "diffusion" and not bc_config(cfg.train).action_norm:
         warnings.warn("policy.head=diffusion with train.action_norm=false: the diffusion head then "
@@ -77,7 +75,7 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        horizon=make_targets(cfg).horizon, width=cfg.policy.width, depth=cfg.policy.depth,
                        heads=cfg.policy.heads, max_tokens=cfg.policy.max_tokens,
                        max_entry_dim=cfg.policy.max_entry_dim, obs_noise=cfg.policy.get("obs_noise", 0.0),
-                       head_pool=cfg.policy.get("head_pool", "mean"), head=cfg.policy.get("head", "mlp"),
+                       head=cfg.policy.get("head", "mlp"),
                        diffusion_steps=cfg.policy.get("diffusion_steps", 100),
                        diffusion_sample_steps=cfg.policy.get("diffusion_sample_steps", 10),
                        dropout=cfg.policy.get("dropout", 0.0),
@@ -87,8 +85,26 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        action=action, keypose_prototypes=cfg.policy.get("keypose_prototypes", 64),
                        keypose_anchors=cfg.policy.get("keypose_anchors", True),
                        keypose_templates=cfg.policy.get("keypose_templates", "all"),
-                       keypose_offsets=cfg.policy.get("keypose_offsets", "mix"),
                        keypose_min_move=_min_move(cfg.policy.get("keypose_min_move")))
+
+
+# policy options removed after they measured no gain: (the value kept, the note with the figures)
+REMOVED_POLICY_OPTIONS = {
+    "state_value_mixing": (None, "2026-12-17", "docs/experiments/2026-12-16-dense-chunks.md"),
+    "head_pool": ("mean", "2026-12-21", "docs/experiments/2026-12-16-dense-chunks.md"),
+    "keypose_offsets": ("choose", "2026-12-21", "docs/experiments/2026-12-17-keypose-templates.md"),
+    "keypose_samples": ("arrivals", "2026-12-21", "docs/experiments/2026-12-18-superseded.md"),
+}
+
+
+def check_removed_options(policy_cfg) -> None:
+    """Refuse a removed policy option set to anything but the behaviour that was kept (a saved
+    run's config may still hold the kept value), naming the option and where its figures are."""
+    for name, (kept, date, note) in REMOVED_POLICY_OPTIONS.items():
+        if name in policy_cfg and (kept is None or policy_cfg[name] != kept):
+            what = "" if kept is None else f" (only {kept!r} is left, always on)"
+            raise ValueError(f"policy.{name}={policy_cfg[name]!r}: the option was removed on {date}{what} after it "
+                             f"measured no gain ({note}); drop it from the command")
 
 
 def _joint_velocities(value, action: str) -> bool:
@@ -116,8 +132,7 @@ def make_targets(cfg):
     from topic_rl.data.buffers import ActionTargets
 
     if cfg.policy.get("action", "dense") == "keypose":
-        return ActionTargets("keypose", cfg.policy.get("keyposes", 1),
-                             samples=cfg.policy.get("keypose_samples", "all"))
+        return ActionTargets("keypose", cfg.policy.get("keyposes", 1))
     return ActionTargets("dense", cfg.policy.horizon)
 
 

@@ -88,8 +88,7 @@ def measure(method: str, suite, encoder, args) -> dict:
 
     torch.manual_seed(0)
     horizon = 1 if args.action == "keypose" else 8
-    keypose = dict(positions="tcp", keypose_offsets="choose", keypose_min_move=(0.005, 0.05),
-                   keypose_anchors="held") if args.action == "keypose" else {}
+    keypose = dict(positions="tcp") if args.action == "keypose" else {}
     policy = make_policy(suite.instructions, encoder, (), action_dim=suite.action_dim, horizon=horizon,
                          width=args.width, depth=args.depth, action=args.action, **keypose)
     options = {"stage2_steps": args.base_steps} if method in ("topic", "tsp") else {}
@@ -97,7 +96,7 @@ def measure(method: str, suite, encoder, args) -> dict:
                              base=BCConfig(steps=args.base_steps, batch_size=64, progress=False),
                              session=BCConfig(steps=args.steps, batch_size=64, lr=3e-4, warmup_steps=20,
                                               progress=False), **options)
-    targets = ActionTargets(args.action, horizon, samples="arrivals" if args.action == "keypose" else "all")
+    targets = ActionTargets(args.action, horizon)
     stream = FSAILStream(suite, args.shots, seed=0, horizon=targets, memory_per_task=strategy.memory_per_task,
                          access=strategy.access)
     session, trained = None, None

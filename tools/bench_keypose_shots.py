@@ -37,8 +37,7 @@ import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
 def policy_overrides(args) -> list[str]:
     """The recipe overrides the flags ask for (a flag left unset keeps the recipes' value)."""
     out = [f"seed={args.seed}"]
-    for flag, key in (("samples", "keypose_samples"), ("obs_noise", "obs_noise"),
-                      ("positions", "positions"), ("offsets", "keypose_offsets")):
+    for flag, key in (("obs_noise", "obs_noise"), ("positions", "positions")):
         if getattr(args, flag) is not None:
             out.append(f"policy.{key}={getattr(args, flag)}")
     if args.joint_velocities:
@@ -59,8 +58,6 @@ def main(argv=None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--samples", default=None, choices=["arrivals", "all"],
-                        help="policy.keypose_samples (default: the recipes')")
     parser.add_argument("--obs-noise", type=float, default=None, help="policy.obs_noise (default: the recipes')")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--shot-seed", type=int, default=None,
@@ -69,7 +66,6 @@ def main(argv=None) -> int:
     # the recipes' key-pose policy (recipes/config/fsail.yaml, policy.*) unless changed here
     parser.add_argument("--positions", default=None, choices=["world", "tcp"],
                         help="policy.positions (tcp: the scene seen from the gripper)")
-    parser.add_argument("--offsets", default=None, choices=["mix", "choose"], help="policy.keypose_offsets")
     parser.add_argument("--joint-velocities", action="store_true",
                         help="policy.joint_velocities=true (the recipes' key-pose default reads them as zeros)")
     parser.add_argument("--min-move", type=float, nargs=2, default=None, metavar=("METRES", "RADIANS"),

@@ -23,15 +23,12 @@ policy:
   keypose_prototypes: 64 # learned offsets the key-pose head mixes
   keypose_anchors: held  # keypose: the head may move an object frame instead of the tcp: held (only an object the fingers hold) | holding (the held object whenever there is one: better trained alone, no gain in the fsail15 base: BENCHMARKS.md, "Anchoring the held object") | true (any object) | false
   keypose_templates: seeded  # keypose, chosen offsets: the candidate templates: seeded (only those seeded from demos so far) | all
-  keypose_samples: arrivals  # keypose: train on the observations the policy is queried from (arrivals) | all steps (docs/experiments/2026-12-18-superseded.md)
-  keypose_offsets: choose  # keypose: choose (one template per key pose, its own gripper) | mix (a blend of prototypes): BENCHMARKS.md
   keypose_min_move: [0.005, 0.05]  # keypose: pass over a first key pose this close (m, rad) to the current tcp pose with the gripper unchanged (null: never)
   positions: tcp         # tcp: the state tokenizer sees frame positions relative to the tcp (translation-invariant choices) | world
   joint_velocities: null   # read agent/qvel: null = not for keypose (each query sees a settled arm, demos pass their key frames moving: BENCHMARKS.md, the diagonal), yes for dense | true | false
   horizon: 16            # dense: H, actions predicted per query (measured against 4, 8, 32: BENCHMARKS.md)
   max_tokens: 16
   max_entry_dim: 32
-  head_pool: mean        # mean | attention (learned token weights before the action head)
   head: mlp              # mlp: deterministic chunk, L1 | diffusion: DDPM-trained, DDIM-sampled (train.loss_function unused)
   diffusion_steps: 100   # diffusion head: noise levels in training
   diffusion_sample_steps: 10   # diffusion head: DDIM steps per policy query

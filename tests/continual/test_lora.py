@@ -20,14 +20,14 @@ def encoder():
 def _strategy(suite, encoder, **options):
     torch.manual_seed(0)
     policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=1, width=32, depth=1,
-                         action="keypose", positions="tcp", keypose_offsets="choose", keypose_anchors="held",
+                         action="keypose", positions="tcp", keypose_anchors="held",
                          keypose_templates="seeded")
     return make_strategy("lora", policy, encoder, base=BCConfig(steps=20, batch_size=32, progress=False),
                          session=BCConfig(steps=20, batch_size=16, warmup_steps=5, progress=False), **options)
 
 
 def _stream(suite, cache):
-    return FSAILStream(suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1, samples="arrivals"), root=cache)
+    return FSAILStream(suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1), root=cache)
 
 
 def test_lora_adapts_the_new_task_and_leaves_every_other_task_bit_identical(tiny_suite, demo_cache, encoder):

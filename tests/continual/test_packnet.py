@@ -20,7 +20,7 @@ def encoder():
 def _strategy(suite, encoder, **options):
     torch.manual_seed(0)
     policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=1, width=32, depth=1,
-                         action="keypose", positions="tcp", keypose_offsets="choose", keypose_anchors="held",
+                         action="keypose", positions="tcp", keypose_anchors="held",
                          keypose_templates="seeded")
     return make_strategy("packnet", policy, encoder, base=BCConfig(steps=20, batch_size=32, progress=False),
                          session=BCConfig(steps=20, batch_size=16, warmup_steps=5, progress=False), **options)
@@ -28,7 +28,7 @@ def _strategy(suite, encoder, **options):
 
 def test_packnet_masks_are_disjoint_and_old_tasks_keep_their_outputs(tiny_suite, demo_cache, encoder):
     strategy = _strategy(tiny_suite, encoder, prune_fraction=0.5, retrain_steps=5)
-    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1, samples="arrivals"),
+    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1),
                          root=demo_cache)
     obs = {}
     for session in stream:

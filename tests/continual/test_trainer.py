@@ -155,13 +155,12 @@ def test_one_shot_keypose_session_learns_pickcube_on_unseen_seeds(encoder, demo_
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
     from topic_rl.fsail.stream import FSAILStream
 
-    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1, samples="arrivals"),
+    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1),
                          root=demo_cache)
     part = stream.session(1).partition  # PickCube, one demo
     torch.manual_seed(0)
     policy = make_policy(tiny_suite.instructions, encoder, [], action_dim=7, horizon=1, width=64, depth=2,
-                         action="keypose", obs_noise=0.1, positions="tcp", keypose_offsets="choose",
-                         keypose_min_move=(0.005, 0.05))
+                         action="keypose", obs_noise=0.1, positions="tcp")
     fit_normalization(policy, part, encoder, actions=True)
     BCTrainer(policy, BCConfig(steps=300, batch_size=64, lr=1e-3, warmup_steps=20, progress=False)).fit(part)
     task = tiny_suite.task("PickCube")

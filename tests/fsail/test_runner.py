@@ -24,8 +24,7 @@ def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, sho
     torch.manual_seed(0)
     horizon = 4 if action == "dense" else 1
     # key poses as the recipes run them: the scene seen from the gripper, chosen templates
-    keypose = {} if action == "dense" else dict(positions="tcp", keypose_offsets="choose",
-                                                    keypose_min_move=(0.005, 0.05))
+    keypose = {} if action == "dense" else dict(positions="tcp")
     policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=horizon, width=32, depth=1,
                          action=action, **keypose)
     strategy = make_strategy(method, policy, encoder, base=BCConfig(steps=40, batch_size=32, progress=False),

@@ -77,7 +77,7 @@ def test_seeded_templates_only_leave_unseeded_ones_no_probability():
     features = torch.randn(2, 3 + layout.num_tokens, 32)
     mask = torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool)
     for templates in ("seeded", "all"):
-        head = KeyPoseHead(width=32, prototypes=8, offsets="choose", templates=templates)
+        head = KeyPoseHead(width=32, prototypes=8, templates=templates)
         p = head.distribution(features, mask, obs)["offset_logp"].exp()
         assert (p > 0).all()  # nothing seeded yet: every prototype is a candidate
         head.template_used[:3] = True
@@ -125,17 +125,17 @@ def test_prediction_translates_with_the_chosen_frame(tiny_suite, encoder):
     assert torch.allclose(after[..., 3:], before[..., 3:], atol=1e-5)
 
 
-@pytest.mark.parametrize("offsets,positions", [("mix", "world"), ("choose", "tcp")])
-def test_one_demo_trained_prediction_follows_the_object(tiny_suite, demo_cache, encoder, offsets, positions):
+@pytest.mark.parametrize("positions", ["world", "tcp"])
+def test_one_demo_trained_prediction_follows_the_object(tiny_suite, demo_cache, encoder, positions):
     """Trained on one PickCube demo (translation-augmented), the first key pose (above the
-    cube) follows the cube to a place the demo never had it; chosen templates also fit every
-    key pose's gripper command."""
+    cube) follows the cube to a place the demo never had it; the chosen templates also fit
+    every key pose's gripper command."""
     demos = session_demos(tiny_suite, 1, 1, root=demo_cache)
     buffers = SessionReplayBuffers(ActionTargets("keypose", 1), action_dim=7, seed=0)
     part = buffers.add_session(0, demos, {"PickCube": tiny_suite.task("PickCube").instruction_id})
     torch.manual_seed(0)
     policy = make_policy(tiny_suite.instructions, encoder, [], action_dim=7, horizon=1, width=32, depth=1,
-                         action="keypose", obs_noise=0.1, keypose_offsets=offsets, positions=positions)
+                         action="keypose", obs_noise=0.1, positions=positions)
     fit_normalization(policy, part, encoder, actions=True)
     BCTrainer(policy, BCConfig(steps=150, batch_size=64, lr=1e-3, warmup_steps=10, progress=False)).fit(part)
     first = part.task_buffer("PickCube")[:][:1]
@@ -150,24 +150,23 @@ def test_one_demo_trained_prediction_follows_the_object(tiny_suite, demo_cache, 
     target = first["action_chunk"][0, 0]
     assert (before[:3] - target[:3]).norm() < 0.01  # it fits its demo
     assert (after[:3] - before[:3] - shift).norm() < 0.01  # and moves with the cube
-    if offsets == "choose":
-        with torch.no_grad():
-            every = part.task_buffer("PickCube")[:]
-            pred = policy(every.clone())["action_chunk"][:, 0]
-        assert (pred[:, 7] == every["action_chunk"][:, 0, 7]).float().mean() > 0.9  # every demo step
+    with torch.no_grad():
+        every = part.task_buffer("PickCube")[:]
+        pred = policy(every.clone())["action_chunk"][:, 0]
+    assert (pred[:, 7] == every["action_chunk"][:, 0, 7]).float().mean() > 0.9  # every demo step
 
 
 def test_fit_targets_seeds_templates_at_uncovered_key_poses(tiny_suite, demo_cache, encoder):
-    """``offsets="choose"``: templates start at demo key poses (offset from the nearest object
+    """Templates start at demo key poses (offset from the nearest object
     or goal position, rotation, gripper) until each key pose has one within tolerance, using at
     most half the free ones; a later session's new key poses get free templates, and the
     seeded ones stay as they are."""
     demos = session_demos(tiny_suite, 1, 1, root=demo_cache)
     buffers = SessionReplayBuffers(ActionTargets("keypose", 1), action_dim=7, seed=0)
     part = buffers.add_session(0, demos, {"PickCube": tiny_suite.task("PickCube").instruction_id})
-    head = KeyPoseHead(width=32, prototypes=16, offsets="choose")
+    head = KeyPoseHead(width=32, prototypes=16)
     data = part.task_buffer("PickCube")[:]
-    head.fit_targets([data], torch.Generator().manual_seed(0))
+    head.fit_targets([data])
     seeded = head.template_used.nonzero().flatten()
     assert 0 < len(seeded) <= 8
     layout = frame_layout(data["observation"], 32)
@@ -198,9 +197,8 @@ def test_min_move_passes_over_a_candidate_that_would_not_move():
     other = torch.tensor([[0.1, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0]])
     dist = {"candidates": torch.stack([tcp, other], 1).reshape(1, 1, 1, 2, 1, 7),  # [B, K, A, F1, P, 7]
             "frame_logp": torch.log(torch.tensor([[[0.9, 0.1]]])), "anchor_logp": torch.zeros(1, 1, 1),
-            "offset_logp": torch.zeros(1, 1, 1), "tcp": tcp, "gripper_logit": torch.ones(1, 1),
-            "gripper_per_offset": False}
-    assert torch.allclose(KeyPoseHead(32).predict(dist)[0, 0, :7], tcp[0])
+            "offset_logp": torch.zeros(1, 1, 1), "tcp": tcp, "gripper_logit": torch.ones(1)}  # one template
+    assert torch.allclose(KeyPoseHead(32, min_move=None).predict(dist)[0, 0, :7], tcp[0])
     moved = KeyPoseHead(32, min_move=(0.005, 0.05)).predict(dist)
     assert torch.allclose(moved[0, 0, :7], other[0]) and moved[0, 0, 7] == 1.0
 
@@ -259,9 +257,11 @@ def test_scene_seen_from_the_gripper_translates_the_prediction_exactly(tiny_suit
     assert torch.allclose(h, h_moved, atol=1e-5)
     for key in ("frame_logp", "anchor_logp", "gripper_logit"):
         assert torch.allclose(dist[key], dist_moved[key], atol=1e-5)
-    observed = dist["candidates"][..., 1:, :]  # [B, K, A, F, 7]: frame 0 is the world
-    assert torch.allclose(dist_moved["candidates"][..., 1:, :3] - observed[..., :3], shift, atol=1e-5)
-    assert torch.allclose(dist_moved["candidates"][..., 1:, 3:], observed[..., 3:], atol=1e-5)
+    observed = dist["candidates"][..., 1:, :, :]  # [B, K, A, F, P, 7]: frame 0 is the world
+    moved_obs = dist_moved["candidates"][..., 1:, :, :]
+    assert observed.shape[-3:-1] == (5, 64)  # goal, obj, tcp, and obj, tcp with the world's axes; 64 templates
+    assert torch.allclose(moved_obs[..., :3] - observed[..., :3], shift, atol=1e-5)
+    assert torch.allclose(moved_obs[..., 3:], observed[..., 3:], atol=1e-5)
     # seen in world positions, the same policy's decisions follow the positions
     (h, _), (h_moved, _) = decisions["world"]
     assert not torch.allclose(h, h_moved, atol=1e-4)
@@ -284,7 +284,7 @@ def test_each_point_of_a_point_set_is_a_frame_of_its_own():
     assert layout.full_pose == [True, True, False, False, False]
     # tokens in sorted key order: agent/qpos, goal_pose, tcp_pose, vertices: the three share one token
     assert layout.token_index == [1, 2, 3, 3, 3]
-    head = KeyPoseHead(width=32, offsets="choose")
+    head = KeyPoseHead(width=32)
     dist = head.distribution(torch.randn(2, 4 + 4, 32), torch.ones(2, 8, dtype=torch.bool), obs)
     ref = dist["frames"]  # the world, goal, tcp, three corners, then the full poses' axis twins
     assert torch.allclose(ref[0, 3:6, :3], obs["extra", "vertices"][0].reshape(3, 3))
@@ -295,7 +295,7 @@ def test_each_point_of_a_point_set_is_a_frame_of_its_own():
 
 def test_a_point_frames_prediction_moves_with_its_point():
     obs = _drawing_obs(1)
-    head = KeyPoseHead(width=32, offsets="choose", anchors=False)
+    head = KeyPoseHead(width=32, anchors=False)
     with torch.no_grad():
         head.proto_pos.zero_()  # every template on its frame (the corner) itself
         head.template_used[0] = True
@@ -326,7 +326,7 @@ def test_each_task_gets_its_turn_at_the_templates():
 
     many = part(torch.stack([torch.tensor([0.05 * i, 0.3, 0.0]) for i in range(20)]))
     few = part(torch.tensor([[0.0, 0.0, 0.05], [0.0, 0.0, 0.15]]))
-    head = KeyPoseHead(width=32, prototypes=16, offsets="choose")  # 8 templates for the base
+    head = KeyPoseHead(width=32, prototypes=16)  # 8 templates for the base
     head.fit_targets([many, few])
     templates = head.proto_pos[head.template_used]
     for offset in few["action_chunk"][:, 0, :3]:
@@ -348,7 +348,7 @@ def test_holding_anchors_move_the_held_object_to_where_the_demo_put_it():
                                                          "goal_pos": goal}}, [1])
     target = torch.cat([torch.tensor([0.3, 0.2, 0.25]), quat, torch.tensor([-1.0])])  # keep holding it
     part = TensorDict({"observation": obs, "action_chunk": target[None, None]}, [1])
-    head = KeyPoseHead(width=32, prototypes=4, offsets="choose", anchors="holding", templates="seeded")
+    head = KeyPoseHead(width=32, prototypes=4, anchors="holding", templates="seeded")
     head.fit_targets([part])
     assert head.template_used.sum() == 1
     layout = frame_layout(obs, 32)

@@ -238,11 +238,11 @@ def test_registered_name_table_does_not_depend_on_the_order_names_arrive_in(enco
     assert torch.equal(a.name_table, b.name_table)
 
 
-def test_attention_pooling_head_weighs_tokens():
+def test_chunk_head_pools_only_valid_tokens():
     from topic_rl.modules.heads import ChunkActionHead
 
     torch.manual_seed(0)
-    head = ChunkActionHead(8, horizon=2, action_dim=3, pool="attention")
+    head = ChunkActionHead(8, horizon=2, action_dim=3)
     x = torch.randn(2, 5, 8)
     mask = torch.tensor([[True] * 5, [True, True, False, False, False]])
     out = head(x, mask)
@@ -250,8 +250,8 @@ def test_attention_pooling_head_weighs_tokens():
     x2 = x.clone()
     x2[1, 2:] = 100.0  # padded positions change nothing
     assert torch.allclose(head(x2, mask)[1], out[1])
-    with pytest.raises(ValueError, match="pool must be"):
-        ChunkActionHead(8, 2, 3, pool="max")
+    x2[0, 2:] = 100.0  # valid ones do
+    assert not torch.allclose(head(x2, mask)[0], out[0])
 
 
 def test_action_normalization_maps_head_output_to_the_action_space():
@@ -289,7 +289,7 @@ def test_weights_of_and_load_weights_leave_buffers_alone():
     assert all(torch.equal(p, 2 * dict(head.named_parameters())[k]) for k, p in other.named_parameters())
     assert torch.equal(other.action_loc, stats)  # a merge of weights never rescales the statistics
     with pytest.raises(ValueError, match="do not fit"):
-        load_weights(ChunkActionHead(8, horizon=2, action_dim=3, pool="attention"), w)
+        load_weights(ChunkActionHead(8, horizon=2, action_dim=3, hidden=16), w)
 
 
 def test_weight_scopes_nest_and_name_the_right_blocks(policy):

@@ -41,8 +41,16 @@ def test_a_removed_policy_option_is_refused_by_name(tiny_suite):
     cfg = OmegaConf.load(Path(__file__).resolve().parents[2] / "recipes" / "config" / "base.yaml")
     OmegaConf.set_struct(cfg, False)
     cfg.policy.state_value_mixing = "film"  # what `+policy.state_value_mixing=film` sets
-    with pytest.raises(ValueError, match="policy.state_value_mixing was removed"):
+    with pytest.raises(ValueError, match="policy.state_value_mixing='film': the option was removed"):
         make_cfg_policy(cfg, tiny_suite, encoder=None)
+    from utils import check_removed_options
+
+    for name, value, note in (("keypose_offsets", "mix", "keypose-templates"), ("keypose_samples", "all", "superseded"),
+                              ("head_pool", "attention", "dense-chunks")):
+        with pytest.raises(ValueError, match=f"policy.{name}='{value}'.*removed.*{note}"):
+            check_removed_options({name: value})
+    # a saved run's config holding the value that was kept reads as before
+    check_removed_options({"keypose_offsets": "choose", "keypose_samples": "arrivals", "head_pool": "mean"})
 
 
 def test_joint_velocities_default_to_what_each_action_space_needs(tiny_suite):

@@ -145,9 +145,8 @@ def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool 
 
     Registers the partition's state entries (names embedded by ``encoder``), fits the
     statistics of entries not fitted yet and, with ``actions``, the action head's
-    per-dimension action statistics (done once, on the base session). A key-pose head with
-    chosen offsets also seeds templates for key poses its seeded templates do not cover, in
-    every session.
+    per-dimension action statistics (done once, on the base session). A key-pose head also
+    seeds templates for key poses its seeded templates do not cover, in every session.
     """
     parts = [partition.task_buffer(t)[:] for t in partition.task_names]
     obs = [td["observation"] for td in parts]
@@ -158,10 +157,8 @@ def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool 
     head = action_head(policy)
     if actions:
         head.fit_action_normalization(torch.cat([td["action"] for td in parts]))
-        if isinstance(head, KeyPoseHead):  # its prototypes start at the demos' key poses
-            head.fit_targets(parts, torch.Generator().manual_seed(0))
-    elif isinstance(head, KeyPoseHead) and head.offsets == "choose":
-        head.fit_targets(parts)  # templates for the new tasks' key poses the seeded ones miss
+    if isinstance(head, KeyPoseHead):  # templates at the (new tasks') key poses the seeded ones miss
+        head.fit_targets(parts)
 
 
 def sampler_generators(source) -> list[torch.Generator]:

@@ -46,14 +46,14 @@ class ActionTargets:
     ``kind="dense"``: its next ``horizon`` control actions (:func:`add_action_chunks`);
     ``"keypose"``: its next ``horizon`` key poses (:func:`~topic_rl.data.keyposes.add_keypose_targets`),
     key frames found by ``keyframes`` (a task's own rule, e.g. ``path_error`` for drawing,
-    replaces ``keyframes.rule``), from every transition or only the key-pose ``"arrivals"``
-    (``samples``, :func:`~topic_rl.data.keyposes.add_keypose_targets`).
+    replaces ``keyframes.rule``), kept only at the observations a key-pose policy is queried
+    from (``samples="arrivals"`` of :func:`~topic_rl.data.keyposes.add_keypose_targets`:
+    training on every step measured 0.30 against 0.90, docs/experiments/2026-12-18-superseded.md).
     """
 
     kind: str = "dense"
     horizon: int = 8
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
-    samples: str = "all"  # keypose: "all" transitions or the "arrivals" a policy is queried from
 
     def __post_init__(self):
         if self.kind not in TARGET_KINDS:
@@ -68,7 +68,7 @@ class ActionTargets:
         cfg = self.keyframes if rule is None else replace(self.keyframes, rule=rule)
         # key frames read the gripper from the task's own action width (a padded zero is not
         # a gripper command), so the padding to the suite's width comes after them
-        td = add_keypose_targets(td, self.horizon, cfg, self.samples)
+        td = add_keypose_targets(td, self.horizon, cfg, samples="arrivals")
         if action_dim is not None and td["action"].shape[-1] < action_dim:
             td["action"] = F.pad(td["action"], (0, action_dim - td["action"].shape[-1]))
         return td

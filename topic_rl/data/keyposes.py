@@ -230,7 +230,8 @@ def add_keypose_targets(td: TensorDictBase, horizon: int = 1, cfg: KeyframeConfi
     first ``window + 1`` of each episode and of each key frame on (the executor queries on
     arrival, after a gripper change's hold), as PerAct trains on key-frame observations. The
     steps on the way to a key pose, whose targets flip from one key pose to the next a
-    millimetre apart, are left out. ``"all"`` keeps every transition.
+    millimetre apart, are left out (what training uses: :class:`~topic_rl.data.buffers.ActionTargets`).
+    ``"all"`` keeps every transition (each one's next key poses, for inspection).
     """
     if horizon < 1:
         raise ValueError(f"key-pose horizon must be >= 1, got {horizon}")

@@ -25,17 +25,11 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * weights).sum(-2) / weights.sum(-2).clamp_min(1.0)
 
 
-def attention_pool(x: torch.Tensor, mask: torch.Tensor, score: nn.Module) -> torch.Tensor:
-    """Softmax-weighted mean of the valid positions, the weights ``score(x)`` learned."""
-    logits = score(x).squeeze(-1).masked_fill(~mask, float("-inf"))
-    return (torch.softmax(logits, -1).unsqueeze(-1) * x).sum(-2)
-
-
 class ChunkHead(nn.Module):
     """What every action head shares: token pooling and the action normalisation.
 
-    ``pool="mean"`` averages every valid token (language and observation alike);
-    ``"attention"`` learns a score per token and takes the softmax-weighted mean.
+    Pooling averages every valid token (language and observation alike; a learned attention
+    pool measured no better and was removed: docs/experiments/2026-12-16-dense-chunks.md).
 
     Heads predict normalised actions and return ``prediction * action_scale + action_loc``
     in the suite's action space. Both are buffers (identity until
@@ -43,12 +37,9 @@ class ChunkHead(nn.Module):
     no strategy trains or merges them.
     """
 
-    def __init__(self, width: int, horizon: int, action_dim: int, pool: str = "mean"):
+    def __init__(self, width: int, horizon: int, action_dim: int):
         super().__init__()
-        if pool not in ("mean", "attention"):
-            raise ValueError(f"pool must be 'mean' or 'attention', got {pool!r}")
-        self.horizon, self.action_dim, self.pool = horizon, action_dim, pool
-        self.score = nn.Linear(width, 1) if pool == "attention" else None
+        self.horizon, self.action_dim = horizon, action_dim
         self.register_buffer("action_loc", torch.zeros(action_dim))
         self.register_buffer("action_scale", torch.ones(action_dim))
 
@@ -63,7 +54,7 @@ class ChunkHead(nn.Module):
 
     def pooled(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``[*B, C]``: the valid tokens of ``features [*B, T, C]`` pooled."""
-        return masked_mean(features, mask) if self.score is None else attention_pool(features, mask, self.score)
+        return masked_mean(features, mask)
 
     def normalize(self, chunk: torch.Tensor) -> torch.Tensor:
         """Suite-space actions ``[..., A]`` -> the head's normalised units."""
@@ -78,9 +69,8 @@ class ChunkActionHead(ChunkHead):
     """Pool the valid tokens, then an MLP to ``[*B, H, A]`` (deterministic BC head; pooling
     and normalisation as in :class:`ChunkHead`)."""
 
-    def __init__(self, width: int, horizon: int, action_dim: int, hidden: int = 256,
-                 pool: str = "mean"):
-        super().__init__(width, horizon, action_dim, pool)
+    def __init__(self, width: int, horizon: int, action_dim: int, hidden: int = 256):
+        super().__init__(width, horizon, action_dim)
         self.mlp = nn.Sequential(
             nn.LayerNorm(width), nn.Linear(width, hidden), nn.GELU(),
             nn.Linear(hidden, horizon * action_dim),
@@ -142,11 +132,11 @@ class DiffusionChunkHead(ChunkHead):
     """
 
     def __init__(self, width: int, horizon: int, action_dim: int, hidden: int = 512,
-                 pool: str = "mean", train_steps: int = 100, sample_steps: int = 10,
+                 train_steps: int = 100, sample_steps: int = 10,
                  blocks: int = 3, clip_sample: float = 20.0):
         from torchrl.modules import DiffusionActor
 
-        super().__init__(width, horizon, action_dim, pool)
+        super().__init__(width, horizon, action_dim)
         if train_steps <= 20:
             raise ValueError(f"diffusion train_steps must be more than 20, got {train_steps}: the "
                              "compressed schedule's last beta, 20 / train_steps, must stay under 1")

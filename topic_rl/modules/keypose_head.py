@@ -14,15 +14,15 @@ of its ``K`` key poses the head chooses:
 - an **anchor** A, the thing to move: the tcp itself, or an object frame (the object held:
   its in-hand transform ``A^-1 * tcp`` is read from the current observation, so the tcp
   target follows where the object really is in the hand);
-- an **offset** O among ``prototypes`` learned offsets (position and 6-D rotation): with
-  ``offsets="choose"`` one of them, a third discrete choice beside the frame and the anchor,
-  and each prototype carries its own gripper command (a key pose is then one of a few
-  templates, offset and gripper together, as RVT's heatmap argmax and rotation bins are:
-  the gripper follows the phase chosen); with ``offsets="mix"`` a convex mixture weighted
-  from the pooled features, and the gripper from those features.
+- an **offset** O, one of ``prototypes`` learned templates (position, 6-D rotation and its
+  own gripper command), a third discrete choice beside the frame and the anchor: a key pose
+  is one of a few templates, offset and gripper together, as RVT's heatmap argmax and
+  rotation bins are, so the gripper follows the phase chosen. (A convex mixture of the
+  offsets with the gripper read from the features was measured worse and removed:
+  docs/experiments/2026-12-17-keypose-templates.md.)
 
-The target is ``tcp* = F * O * (A^-1 * tcp)``, and a gripper command. The offset is a
-mixture of stored values, not a function of absolute positions, so it cannot extrapolate
+The target is ``tcp* = F * O * (A^-1 * tcp)``, and a gripper command. The offset is one of
+a few stored values, not a function of absolute positions, so it cannot extrapolate
 with them: moving the objects moves the target by the same amount (one demo generalises to
 new object positions), as long as the same frame and offset are chosen.
 
@@ -69,7 +69,6 @@ from topic_rl.poses import (
 
 TCP_FRAME = ("extra", "tcp_pose")
 KEYPOSE_DIM = 8
-OFFSETS = ("choose", "mix")
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
 QPOS = ("agent", "qpos")
 TEMPLATES = ("all", "seeded")
@@ -176,12 +175,6 @@ def _frame_poses(observation: TensorDictBase, layout: FrameLayout) -> torch.Tens
     return torch.stack(poses, -2)
 
 
-def _mix_rotations(mats: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Weighted mean of rotation matrices ``[..., N, 3, 3]`` projected back to a rotation."""
-    mean = (weights[..., None, None] * mats).sum(-3)
-    return rotation_6d_to_matrix(mean[..., :2, :].flatten(-2))  # pytorch3d's 6-D: the first two rows
-
-
 class KeyPoseHead(ChunkHead):
     """Next ``horizon`` key poses ``[*B, K, 8]`` (position, quaternion wxyz, gripper) from the
     MVTE's features and the observation's frames (see module docstring).
@@ -191,7 +184,7 @@ class KeyPoseHead(ChunkHead):
         horizon: K, key poses predicted per query (SAM-E predicts 5; the executor reaches
             the first and queries again).
         max_entry_dim: the state tokenizer's, to locate each frame's token.
-        prototypes: M, learned offsets the head mixes.
+        prototypes: M, learned offset templates the head chooses among.
         hidden: width of the pooled-feature MLP.
         anchors: let the head move an object's frame rather than the tcp: ``True`` any
             object's, ``"held"`` only an object the fingers hold (closed on something, not on
@@ -200,35 +193,30 @@ class KeyPoseHead(ChunkHead):
             seeded from such a key pose are the held object's target, not the tcp's: the
             target then follows the object as it now sits in the hand, a closed loop on it at
             key-pose rate), ``False`` never.
-        pool: ``"mean"`` | ``"attention"``, as :class:`ChunkHead`.
-        offsets: ``"choose"``: one prototype per key pose | ``"mix"``: a convex mixture.
         min_move: ``(metres, radians)``: at inference, a candidate of the first key pose this
             close to the current tcp pose is passed over (``None``: never).
-        templates: with chosen offsets, which templates are candidates: ``"seeded"`` only
+        templates: which templates are candidates: ``"seeded"`` only
             those seeded from demos so far (``template_used``), ``"all"`` every prototype,
             the unseeded ones at their random start too.
     """
 
     def __init__(self, width: int, horizon: int = 1, max_entry_dim: int = 32, prototypes: int = 64,
-                 hidden: int = 256, anchors: bool = True, pool: str = "mean", offsets: str = "mix",
-                 min_move: tuple[float, float] | None = None, templates: str = "all"):
-        super().__init__(width, horizon, KEYPOSE_DIM, pool)
-        if offsets not in OFFSETS:
-            raise ValueError(f"offsets must be one of {OFFSETS}, got {offsets!r}")
+                 hidden: int = 256, anchors: bool | str = "held",
+                 min_move: tuple[float, float] | None = (0.005, 0.05), templates: str = "seeded"):
+        super().__init__(width, horizon, KEYPOSE_DIM)
         if not (isinstance(anchors, bool) or anchors in ANCHORS):
             raise ValueError(f"anchors must be one of (True, False, {', '.join(map(repr, ANCHORS))}), got {anchors!r}")
         if templates not in TEMPLATES:
             raise ValueError(f"templates must be one of {TEMPLATES}, got {templates!r}")
         self.templates = templates
         self.max_entry_dim, self.prototypes, self.anchors = max_entry_dim, prototypes, anchors
-        self.offsets, self.min_move = offsets, min_move
+        self.min_move = min_move
         k = horizon
         self.trunk = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, hidden), nn.GELU())
-        # per key pose: frame query, anchor query, prototype logits, gripper logit
+        # per key pose: frame query, anchor query, template logits
         self.frame_query = nn.Linear(hidden, k * width)
         self.anchor_query = nn.Linear(hidden, k * width)
         self.proto_logits = nn.Linear(hidden, k * prototypes)
-        self.gripper = nn.Linear(hidden, k)
         self.frame_key = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width))
         self.anchor_key = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, width))
         self.world_key = nn.Parameter(torch.randn(width) * 0.02)
@@ -237,37 +225,26 @@ class KeyPoseHead(ChunkHead):
         self.proto_pos = nn.Parameter(torch.randn(prototypes, 3) * 0.05)
         identity6 = torch.tensor([1.0, 0, 0, 0, 1, 0])
         self.proto_rot = nn.Parameter(identity6 + torch.randn(prototypes, 6) * 0.1)
-        if offsets == "choose":  # each template's gripper logit (no draw from torch's RNG)
-            self.proto_gripper = nn.Parameter(torch.zeros(prototypes))
-            # templates seeded from demos so far; the others are free for later sessions' key poses
-            self.register_buffer("template_used", torch.zeros(prototypes, dtype=torch.bool))
+        self.proto_gripper = nn.Parameter(torch.zeros(prototypes))  # each template's gripper logit
+        # templates seeded from demos so far; the others are free for later sessions' key poses
+        self.register_buffer("template_used", torch.zeros(prototypes, dtype=torch.bool))
 
     @torch.no_grad()
     def fit_action_normalization(self, actions: torch.Tensor, min_std: float = 1e-2) -> None:
         """Nothing to normalise: key poses are metres and rotations in the observation's frames."""
 
     @torch.no_grad()
-    def fit_targets(self, parts: list[TensorDictBase], generator: torch.Generator | None = None) -> None:
-        """Start the prototypes where the demos' key poses are (``parts``: training samples
-        with ``observation`` and ``action_chunk [N, K, 8]``, one TensorDict per task).
-
-        Mixed offsets: rotations drawn from the key poses' (a rotation loss has no gradient
-        half a turn away from its target, so prototypes must not start at the identity when
-        the gripper points down). Chosen offsets (``offsets="choose"``): whole templates, a
-        key pose's offset from its nearest object or goal position with its rotation and
-        gripper, so every phase of the demos has a template from the first step (the mixture
-        of experts otherwise lets one template take several phases). Called again in a later
-        session, it seeds free templates for the new tasks' key poses that the seeded ones do
-        not cover, and leaves the others as they are."""
-        if self.offsets == "choose":
-            self._seed_templates(parts)
-            return
-        quats = torch.cat([td["action_chunk"].reshape(-1, td["action_chunk"].shape[-1])[:, 3:7].float()
-                           for td in parts]) if parts else torch.zeros(0, 4)
-        if not len(quats):
-            return
-        pick = torch.randint(len(quats), (self.prototypes,), generator=generator)
-        self.proto_rot.copy_(matrix_to_rotation_6d(quat_to_matrix(standardize(quats[pick]))))
+    def fit_targets(self, parts: list[TensorDictBase]) -> None:
+        """Start templates where the demos' key poses are (``parts``: training samples with
+        ``observation`` and ``action_chunk [N, K, 8]``, one TensorDict per task): whole
+        templates, a key pose's offset from its nearest object or goal position with its
+        rotation and gripper, so every phase of the demos has a template from the first step
+        (the mixture of experts otherwise lets one template take several phases; a rotation
+        loss has no gradient half a turn away, so a template must not start at the identity
+        when the gripper points down). Called again in a later session, it seeds free
+        templates for the new tasks' key poses that the seeded ones do not cover, and leaves
+        the others as they are. Deterministic."""
+        self._seed_templates(parts)
 
     @torch.no_grad()
     def _seed_templates(self, parts: list[TensorDictBase], tolerance: float = 1.0) -> list[int]:
@@ -351,8 +328,8 @@ class KeyPoseHead(ChunkHead):
     def distribution(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                      names: torch.Tensor | None = None) -> dict:
         """Everything the loss and the prediction need: per (anchor, frame, offset) candidate
-        tcp targets ``[*B, K, A, F, P, 7]`` (``P`` = 1 for mixed offsets), the log-probabilities
-        of each choice, the gripper logits ``[*B, K]``, the frame poses ``[*B, F, 7]`` and the
+        tcp targets ``[*B, K, A, F, P, 7]``, the log-probabilities of each choice, the
+        templates' gripper logits ``[P]``, the frame poses ``[*B, F, 7]`` and the
         current tcp pose ``[*B, 7]``."""
         layout = frame_layout(observation, self.max_entry_dim)
         frames = _frame_poses(observation, layout) if layout.keys else features.new_zeros(
@@ -407,33 +384,24 @@ class KeyPoseHead(ChunkHead):
         anchor_logp = torch.log_softmax(a_logits, -1)
 
         proto_logits = self.proto_logits(h).reshape(*batch, k, self.prototypes)
-        if self.offsets == "choose":  # every prototype is a candidate offset: [P, 7]
-            offset = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
-            if self.templates == "seeded" and self.template_used.any():
-                # an unseeded template is no phase of any demo: left a candidate, it starts
-                # at the identity rotation, is trained as a spare expert by the base session
-                # (which a later session's seeding then overwrites) and is picked with a
-                # frame that fits another template
-                proto_logits = proto_logits.masked_fill(~self.template_used, -1e9)
-            offset_logp = torch.log_softmax(proto_logits, -1)  # [*B, K, P]
-            # F * O for every (frame, prototype), the same for each of the K key poses
-            anchor_target = pose_mul(ref[..., :, None, :], offset).unsqueeze(-4)  # [*B, 1, F1, P, 7]
-        else:  # one offset per key pose: a convex mixture of prototypes
-            w = torch.softmax(proto_logits, -1)
-            off_pos = w @ self.proto_pos  # [*B, K, 3]
-            off_rot = _mix_rotations(rotation_6d_to_matrix(self.proto_rot), w)  # [*B, K, 3, 3]
-            offset = torch.cat([off_pos, matrix_to_quat(off_rot)], -1)  # [*B, K, 7]
-            offset_logp = proto_logits.new_zeros(*batch, k, 1)
-            anchor_target = pose_mul(ref.unsqueeze(-3), offset.unsqueeze(-2)).unsqueeze(-2)  # [*B, K, F1, 1, 7]
+        offset = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)  # [P, 7]
+        if self.templates == "seeded" and self.template_used.any():
+            # an unseeded template is no phase of any demo: left a candidate, it starts at the
+            # identity rotation, is trained as a spare expert by the base session (which a
+            # later session's seeding then overwrites) and is picked with a frame that fits
+            # another template
+            proto_logits = proto_logits.masked_fill(~self.template_used, -1e9)
+        offset_logp = torch.log_softmax(proto_logits, -1)  # [*B, K, P]
+        # F * O for every (frame, template), the same for each of the K key poses
+        anchor_target = pose_mul(ref[..., :, None, :], offset).unsqueeze(-4)  # [*B, 1, F1, P, 7]
 
         # tcp* = F * O * (A^-1 * tcp) for every (anchor, frame, offset)
         cand = pose_mul(anchor_target.unsqueeze(-4), in_hand[..., None, :, None, None, :])  # [*B, K, A, F1, P, 7]
-        # the gripper: the chosen template's ([P]) or, for mixed offsets, the features' ([*B, K])
-        gripper = self.proto_gripper if self.offsets == "choose" else self.gripper(h)
         return {"candidates": cand, "frame_logp": frame_logp, "anchor_logp": anchor_logp,
-                "offset_logp": offset_logp, "tcp": tcp, "gripper_logit": gripper, "tcp_allowed": tcp_allowed,
+                "offset_logp": offset_logp, "tcp": tcp, "gripper_logit": self.proto_gripper,
+                "tcp_allowed": tcp_allowed,
                 "gripper_open": None if qpos is None else qpos[..., -2:].sum(-1) > OPEN_WIDTH,
-                "gripper_per_offset": self.offsets == "choose", "frames": ref, "anchor_target": anchor_target,
+                "frames": ref, "anchor_target": anchor_target,
                 # indices among ref (the world is 0): the tcp's frames, and the frames that turn with an object
                 "tcp_frames": [] if tcp_i is None else [1 + tcp_i, 1 + len(layout.keys) + full.index(tcp_i)],
                 "rotating_frames": [1 + i for i in full]}
@@ -448,7 +416,7 @@ class KeyPoseHead(ChunkHead):
         if self.min_move is not None:
             dpos, dang = pose_distance(cand[..., :1, :, :], dist["tcp"][..., None, None, :])
             still = (dpos < self.min_move[0]) & (dang < self.min_move[1])  # [*B, 1, N]
-            if dist["gripper_per_offset"] and dist.get("gripper_open") is not None:
+            if dist.get("gripper_open") is not None:
                 # a template that opens or closes the gripper where it is does move it
                 opens = (logit > 0).repeat(still.shape[-1] // logit.shape[-1])  # [N]
                 still = still & (opens == dist["gripper_open"][..., None, None])
@@ -457,8 +425,7 @@ class KeyPoseHead(ChunkHead):
             joint = torch.cat([first, joint[..., 1:, :]], -2)
         best = joint.argmax(-1)  # [*B, K]
         pose = cand.gather(-2, best[..., None, None].expand(*best.shape, 1, 7)).squeeze(-2)
-        if dist["gripper_per_offset"]:  # the chosen candidate's template (offsets vary fastest)
-            logit = logit[best % logit.shape[-1]]
+        logit = logit[best % logit.shape[-1]]  # the chosen candidate's template (offsets vary fastest)
         grip = torch.where(logit > 0, 1.0, -1.0).unsqueeze(-1)
         return torch.cat([pose, grip.to(pose.dtype)], -1)
 

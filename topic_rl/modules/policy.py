@@ -53,7 +53,6 @@ def make_policy(
     cameras: Sequence[str] | None = None,
     image_size: tuple[int, int] = (128, 128),
     patch_size: int = 16,
-    head_pool: str = "mean",
     head: str = "mlp",
     diffusion_steps: int = 100,
     diffusion_sample_steps: int = 10,
@@ -62,10 +61,9 @@ def make_policy(
     joint_velocities: bool = True,
     action: str = "dense",
     keypose_prototypes: int = 64,
-    keypose_anchors: bool | str = True,
-    keypose_offsets: str = "mix",
-    keypose_min_move: tuple[float, float] | None = None,
-    keypose_templates: str = "all",
+    keypose_anchors: bool | str = "held",
+    keypose_min_move: tuple[float, float] | None = (0.005, 0.05),
+    keypose_templates: str = "seeded",
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -85,10 +83,10 @@ def make_policy(
     ``action="keypose"`` makes the head a :class:`~topic_rl.modules.keypose_head.KeyPoseHead`:
     ``action_chunk`` is then the next ``horizon`` key poses ``[*B, K, 8]`` (tcp world pose and
     gripper, executed by :class:`~topic_rl.envs.keypose_env.KeyPoseEnv`), each relative to a
-    frame of the observation (``keypose_prototypes`` learned offsets, ``keypose_anchors``:
-    may move a held object's frame, ``keypose_offsets``, ``keypose_min_move`` and
-    ``keypose_templates``: the head's ``offsets``, ``min_move`` and ``templates``); ``head``
-    and the diffusion settings are then unused.
+    frame of the observation (``keypose_prototypes`` learned offset templates,
+    ``keypose_anchors``: may move a held object's frame, ``keypose_min_move`` and
+    ``keypose_templates``: the head's ``anchors``, ``min_move`` and ``templates``, their
+    defaults the recipes'); ``head`` and the diffusion settings are then unused.
     ``"dense"`` (the baseline) predicts ``horizon`` control actions."""
     if action not in ACTION_SPACES:
         raise ValueError(f"policy action must be one of {ACTION_SPACES}, got {action!r}")
@@ -122,33 +120,32 @@ def make_policy(
         TensorDictModule(MultiViewTransformer(width, depth, heads, dropout=dropout), in_keys=mvte_in,
                          out_keys=[("features", "x"), ("features", "mask"), ("features", "prompts")]),
         # the head last: the modules before it draw their initial weights as they always did
-        _head_module(action, head, width, horizon, action_dim, head_pool, diffusion_steps,
+        _head_module(action, head, width, horizon, action_dim, diffusion_steps,
                      diffusion_sample_steps, max_entry_dim, keypose_prototypes, keypose_anchors,
-                     keypose_offsets, keypose_min_move, keypose_templates),
+                     keypose_min_move, keypose_templates),
     )
 
 
-def _head_module(action: str, head: str, width: int, horizon: int, action_dim: int, pool: str,
+def _head_module(action: str, head: str, width: int, horizon: int, action_dim: int,
                  diffusion_steps: int, diffusion_sample_steps: int, max_entry_dim: int,
-                 prototypes: int, anchors: bool | str, offsets: str = "mix",
-                 min_move: tuple[float, float] | None = None, templates: str = "all") -> TensorDictModule:
+                 prototypes: int, anchors: bool | str, min_move: tuple[float, float] | None,
+                 templates: str) -> TensorDictModule:
     features = [("features", "x"), ("features", "mask")]
     if action == "keypose":
         return TensorDictModule(KeyPoseHead(width, horizon, max_entry_dim, prototypes, anchors=anchors,
-                                            pool=pool, offsets=offsets, min_move=min_move,
-                                            templates=templates),
+                                            min_move=min_move, templates=templates),
                                 in_keys=features + ["observation", ("obs_tokens", "names")],
                                 out_keys=[ACTION_KEY])
-    return TensorDictModule(_make_head(head, width, horizon, action_dim, pool, diffusion_steps,
+    return TensorDictModule(_make_head(head, width, horizon, action_dim, diffusion_steps,
                                        diffusion_sample_steps), in_keys=features, out_keys=[ACTION_KEY])
 
 
-def _make_head(head: str, width: int, horizon: int, action_dim: int, pool: str,
+def _make_head(head: str, width: int, horizon: int, action_dim: int,
                diffusion_steps: int, diffusion_sample_steps: int) -> ChunkHead:
     if head == "diffusion":
-        return DiffusionChunkHead(width, horizon, action_dim, pool=pool, train_steps=diffusion_steps,
+        return DiffusionChunkHead(width, horizon, action_dim, train_steps=diffusion_steps,
                                   sample_steps=diffusion_sample_steps)
-    return ChunkActionHead(width, horizon, action_dim, pool=pool)
+    return ChunkActionHead(width, horizon, action_dim)
 
 
 def with_prompts(policy: TensorDictSequential, prompt_modules: Sequence[TensorDictModule],

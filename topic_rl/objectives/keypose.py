@@ -5,9 +5,9 @@ For each of the next ``K`` demo key poses (``action_chunk [*B, K, 8]``, padded o
 target per (anchor, frame) pair. The pose loss is the negative log-likelihood of a mixture
 whose components are those candidates:
 ``-tau * log sum_afo p(a) p(f) p(o) exp(-err_afo / tau)`` (``err`` in cm plus the rotation
-error; ``o`` the offset when the head chooses one), so training settles on one frame, one
-anchor (and one offset) per phase instead of averaging several, and inference takes the most
-likely candidate.
+error and the gripper's; ``o`` the offset template), so training settles on one frame, one
+anchor and one template per phase instead of averaging several, and inference takes the
+most likely candidate.
 
 With one demo every frame explains the key pose (some offset always fits), so the choice is
 a prior's: ``near_weight`` charges each frame its distance (cm) from the target, the world
@@ -15,9 +15,8 @@ and tcp frames ``world_penalty`` metres more (PushCube's goals lie beside the wo
 the tcp is always near the pose it just reached), a frame that turns with its object
 ``rotating_penalty`` metres more than the same position with the world's axes, and
 ``anchor_weight`` charges moving a held object rather than the tcp. With many demos the data
-outweighs both. The gripper command is a binary cross-entropy (open > 0): of the features'
-logit, or, where each offset template carries its own gripper (``offsets="choose"``), inside
-the mixture, as part of how well a template fits the key pose.
+outweighs both. The gripper command is a binary cross-entropy (open > 0) of each template's
+own gripper logit, inside the mixture, as part of how well a template fits the key pose.
 
 Training batches are augmented as PerAct's are: every sample's scene (each pose-valued
 entry, the tcp's too, and its key-pose targets) is shifted by one random translation of up
@@ -90,11 +89,10 @@ class KeyPoseLoss(LossModule):
 
         err = keypose_errors(dist["candidates"], target[..., None, None, None, :7], self.rot_weight)  # [*B, K, A, F1, P]
         is_open = (target[..., 7] > 0).to(target.dtype)
-        if dist["gripper_per_offset"]:  # a template's gripper is part of its fit to the key pose
-            logit = dist["gripper_logit"].expand(*is_open.shape, -1)  # [*B, K, P]
-            grip_err = F.binary_cross_entropy_with_logits(logit, is_open[..., None].expand_as(logit),
-                                                          reduction="none")
-            err = err + self.gripper_weight * grip_err[..., None, None, :]
+        # a template's gripper is part of its fit to the key pose
+        logit = dist["gripper_logit"].expand(*is_open.shape, -1)  # [*B, K, P]
+        grip_err = F.binary_cross_entropy_with_logits(logit, is_open[..., None].expand_as(logit), reduction="none")
+        err = err + self.gripper_weight * grip_err[..., None, None, :]
         pose = -self.tau * torch.logsumexp((joint_logp(dist) - err / self.tau).flatten(-3), -1)  # [*B, K]
         loss_pose = (pose * valid).sum() / denom
 
@@ -116,14 +114,10 @@ class KeyPoseLoss(LossModule):
         allowed = dist["tcp_allowed"].to(valid.dtype).unsqueeze(-1)  # [*B, 1]
         loss_anchor = self.anchor_weight * ((1 - tcp_p) * valid * allowed).sum() / denom
 
-        if dist["gripper_per_offset"]:  # in the pose mixture above; reported for the chosen ones
-            loss_gripper = (grip_err * dist["offset_logp"].exp()).sum(-1)
-            loss_gripper = self.gripper_weight * (loss_gripper * valid).sum() / denom
-            total_gripper = loss_gripper.new_zeros(())
-        else:
-            grip = F.binary_cross_entropy_with_logits(dist["gripper_logit"], is_open, reduction="none")
-            loss_gripper = total_gripper = self.gripper_weight * (grip * valid).sum() / denom
-        total = loss_pose + loss_near + loss_anchor + total_gripper
+        # in the pose mixture above (so not added again); reported for the chosen templates
+        loss_gripper = (grip_err * dist["offset_logp"].exp()).sum(-1)
+        loss_gripper = self.gripper_weight * (loss_gripper * valid).sum() / denom
+        total = loss_pose + loss_near + loss_anchor
         return TensorDict({"loss_bc": total, "loss_pose": loss_pose.detach(), "loss_near": loss_near.detach(),
                            "loss_anchor": loss_anchor.detach(), "loss_gripper": loss_gripper.detach()},
                           batch_size=[])

@@ -24,11 +24,20 @@ def make_suite(name: str):
 def recipe_config(name: str = "fsail", overrides=()):
     """The recipe config ``recipes/config/<name>.yaml`` as Hydra composes it (its defaults
     list included) with ``overrides`` (Hydra's ``key=value`` syntax): what a tool that runs
-    "the recipes' policy" outside a recipe builds from, so it cannot drift from them."""
+    "the recipes' policy" outside a recipe builds from, so it cannot drift from them. An
+    override of a removed policy option is refused by name (or, set to the value kept, dropped)."""
     from hydra import compose, initialize_config_dir
 
+    kept = []
+    for item in overrides:
+        key, _, value = str(item).lstrip("+").partition("=")
+        option = key.removeprefix("policy.")
+        if key.startswith("policy.") and option in REMOVED_POLICY_OPTIONS:
+            check_removed_options({option: value})
+            continue
+        kept.append(item)
     with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
-        return compose(name, overrides=list(overrides))
+        return compose(name, overrides=kept)
 
 
 def read_policy_file(path, flag: str) -> dict:
@@ -54,7 +63,7 @@ def saved_policy_config(saved: dict | None, overrides=()):
 
     cfg = recipe_config("fsail")
     if saved is not None and saved.get("fingerprint"):
-        cfg.policy = OmegaConf.merge(cfg.policy, saved["fingerprint"]["policy"])
+        cfg.policy = OmegaConf.merge(cfg.policy, without_removed_options(saved["fingerprint"]["policy"]))
     return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
 
 
@@ -83,6 +92,8 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        # a run's config from before the option (no key) read them
                        joint_velocities=_joint_velocities(cfg.policy.get("joint_velocities", True), action),
                        action=action, keypose_prototypes=cfg.policy.get("keypose_prototypes", 64),
+                       # a saved run's config from before these options (no key) ran what
+                       # these fallbacks say, not today's defaults
                        keypose_anchors=cfg.policy.get("keypose_anchors", True),
                        keypose_templates=cfg.policy.get("keypose_templates", "all"),
                        keypose_min_move=_min_move(cfg.policy.get("keypose_min_move")))
@@ -105,6 +116,16 @@ def check_removed_options(policy_cfg) -> None:
             what = "" if kept is None else f" (only {kept!r} is left, always on)"
             raise ValueError(f"policy.{name}={policy_cfg[name]!r}: the option was removed on {date}{what} after it "
                              f"measured no gain ({note}); drop it from the command")
+
+
+def without_removed_options(policy_cfg) -> dict:
+    """A saved run's ``policy`` settings without the removed options (each checked first: a
+    policy trained with a removed behaviour is refused by name)."""
+    from omegaconf import OmegaConf
+
+    check_removed_options(policy_cfg)
+    plain = OmegaConf.to_container(policy_cfg) if OmegaConf.is_config(policy_cfg) else dict(policy_cfg)
+    return {k: v for k, v in plain.items() if k not in REMOVED_POLICY_OPTIONS}
 
 
 def _joint_velocities(value, action: str) -> bool:

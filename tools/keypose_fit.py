@@ -76,7 +76,7 @@ def main(argv=None) -> int:
                "gripper": grip.float().mean().item(),
                "object_anchor": {"start": round(on_object[start].float().mean().item(), 3) if start.any() else None,
                                  "later": round(on_object[~start].float().mean().item(), 3)}}
-        if used is not None and used.any() and dist["offset_logp"].shape[-1] == len(used):
+        if used is not None and used.any():
             row["unseeded_mass"] = dist["offset_logp"][:, 0].exp()[:, ~used].sum(-1).mean().item()
         out[task] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()}
         print(f"{task:18s} fit {row['fit']:.2f}  pos {row['pos_cm']:.1f} cm  angle {row['angle']:.2f}  "

@@ -20,9 +20,9 @@ policy:
   heads: 4
   action: keypose        # keypose: the next key end-effector pose(s), reached by the executor (SPEC 2) | dense: H-step action chunks (the baseline)
   keyposes: 1            # K: key poses predicted per query (keypose; the executor reaches the first)
-  keypose_prototypes: 64 # learned offsets the key-pose head mixes
+  keypose_prototypes: 64 # offset templates the key-pose head chooses among
   keypose_anchors: held  # keypose: the head may move an object frame instead of the tcp: held (only an object the fingers hold) | holding (the held object whenever there is one: better trained alone, no gain in the fsail15 base: BENCHMARKS.md, "Anchoring the held object") | true (any object) | false
-  keypose_templates: seeded  # keypose, chosen offsets: the candidate templates: seeded (only those seeded from demos so far) | all
+  keypose_templates: seeded  # keypose: the candidate templates: seeded (only those seeded from demos so far) | all
   keypose_min_move: [0.005, 0.05]  # keypose: pass over a first key pose this close (m, rad) to the current tcp pose with the gripper unchanged (null: never)
   positions: tcp         # tcp: the state tokenizer sees frame positions relative to the tcp (translation-invariant choices) | world
   joint_velocities: null   # read agent/qvel: null = not for keypose (each query sees a settled arm, demos pass their key frames moving: BENCHMARKS.md, the diagonal), yes for dense | true | false

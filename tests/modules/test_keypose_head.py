@@ -153,7 +153,7 @@ def test_one_demo_trained_prediction_follows_the_object(tiny_suite, demo_cache, 
     with torch.no_grad():
         every = part.task_buffer("PickCube")[:]
         pred = policy(every.clone())["action_chunk"][:, 0]
-    assert (pred[:, 7] == every["action_chunk"][:, 0, 7]).float().mean() > 0.9  # every demo step
+    assert (pred[:, 7] == every["action_chunk"][:, 0, 7]).float().mean() > 0.9  # every query observation
 
 
 def test_fit_targets_seeds_templates_at_uncovered_key_poses(tiny_suite, demo_cache, encoder):

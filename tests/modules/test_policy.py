@@ -289,7 +289,9 @@ def test_weights_of_and_load_weights_leave_buffers_alone():
     assert all(torch.equal(p, 2 * dict(head.named_parameters())[k]) for k, p in other.named_parameters())
     assert torch.equal(other.action_loc, stats)  # a merge of weights never rescales the statistics
     with pytest.raises(ValueError, match="do not fit"):
-        load_weights(ChunkActionHead(8, horizon=2, action_dim=3, hidden=16), w)
+        load_weights(ChunkActionHead(8, horizon=2, action_dim=3, hidden=16), w)  # other shapes
+    with pytest.raises(ValueError, match="do not fit"):
+        load_weights(ChunkActionHead(8, horizon=2, action_dim=3), w.exclude(next(iter(w.keys(True, True)))))
 
 
 def test_weight_scopes_nest_and_name_the_right_blocks(policy):

@@ -98,3 +98,29 @@ def test_tools_build_the_recipes_policy_with_a_saved_policys_own_settings(tmp_pa
         read_policy_file(tmp_path / "missing.pt", "--policy")
     with pytest.raises(Exception, match="keypose_anchor"):  # a misspelt setting is refused
         saved_policy_config(None, ["policy.keypose_anchor=true"])
+
+
+def test_a_policy_saved_before_the_removed_options_loads_as_it_acted(tiny_suite):
+    """A saved key-pose policy from before 2026-12-21 (its settings name the removed options
+    at their kept values, its head holds the mixed offsets' unused gripper layer) loads; a
+    removed option set otherwise, saved or on a tool's command line, is refused by name."""
+    import pytest
+    from utils import make_cfg_policy, recipe_config, saved_policy_config
+
+    from topic_rl.modules.text import FrozenTextEncoder
+
+    recipe = OmegaConf.load(Path(__file__).resolve().parents[2] / "recipes" / "config" / "fsail.yaml")
+    old = {**recipe.policy, "keypose_offsets": "choose", "keypose_samples": "arrivals", "head_pool": "mean",
+           "width": 32, "depth": 1}
+    cfg = saved_policy_config({"policy": {}, "fingerprint": {"policy": old}})
+    assert "keypose_offsets" not in cfg.policy and cfg.policy.width == 32
+    policy = make_cfg_policy(cfg, tiny_suite, encoder=FrozenTextEncoder())
+    state = policy.state_dict()
+    head = next(k for k in state if k.endswith("proto_gripper")).removesuffix("proto_gripper")
+    state[head + "gripper.weight"], state[head + "gripper.bias"] = torch.zeros(1, 256), torch.zeros(1)
+    policy.load_state_dict(state)  # strict: the old layer is dropped, nothing else is missing
+    with pytest.raises(ValueError, match="policy.keypose_offsets='mix'.*removed"):
+        saved_policy_config({"policy": {}, "fingerprint": {"policy": {**old, "keypose_offsets": "mix"}}})
+    with pytest.raises(ValueError, match="policy.keypose_samples='all'.*removed"):
+        recipe_config("fsail", ["policy.keypose_samples=all"])
+    assert "keypose_samples" not in recipe_config("fsail", ["policy.keypose_samples=arrivals"]).policy

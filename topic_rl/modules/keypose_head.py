@@ -229,6 +229,13 @@ class KeyPoseHead(ChunkHead):
         # templates seeded from demos so far; the others are free for later sessions' key poses
         self.register_buffer("template_used", torch.zeros(prototypes, dtype=torch.bool))
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # a head saved before 2026-12-21 also holds the mixed offsets' gripper layer, unused
+        # with chosen templates: its policies load as they acted
+        for name in ("gripper.weight", "gripper.bias"):
+            state_dict.pop(prefix + name, None)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     @torch.no_grad()
     def fit_action_normalization(self, actions: torch.Tensor, min_std: float = 1e-2) -> None:
         """Nothing to normalise: key poses are metres and rotations in the observation's frames."""

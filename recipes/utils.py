@@ -28,6 +28,12 @@ def recipe_config(name: str = "fsail", overrides=()):
     override of a removed policy option is refused by name (or, set to the value kept, dropped)."""
     from hydra import compose, initialize_config_dir
 
+    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
+        return compose(name, overrides=_without_removed_overrides(overrides))
+
+
+def _without_removed_overrides(overrides) -> list:
+    """``key=value`` overrides with each removed policy option checked by name and dropped."""
     kept = []
     for item in overrides:
         key, _, value = str(item).lstrip("+").partition("=")
@@ -36,8 +42,7 @@ def recipe_config(name: str = "fsail", overrides=()):
             check_removed_options({option: value})
             continue
         kept.append(item)
-    with initialize_config_dir(str(REPO / "recipes" / "config"), version_base=None):
-        return compose(name, overrides=kept)
+    return kept
 
 
 def read_policy_file(path, flag: str) -> dict:
@@ -64,7 +69,7 @@ def saved_policy_config(saved: dict | None, overrides=()):
     cfg = recipe_config("fsail")
     if saved is not None and saved.get("fingerprint"):
         cfg.policy = OmegaConf.merge(cfg.policy, without_removed_options(saved["fingerprint"]["policy"]))
-    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(_without_removed_overrides(overrides)))
 
 
 def make_cfg_policy(cfg, suite, encoder, state_entries=()):

@@ -123,4 +123,6 @@ def test_a_policy_saved_before_the_removed_options_loads_as_it_acted(tiny_suite)
         saved_policy_config({"policy": {}, "fingerprint": {"policy": {**old, "keypose_offsets": "mix"}}})
     with pytest.raises(ValueError, match="policy.keypose_samples='all'.*removed"):
         recipe_config("fsail", ["policy.keypose_samples=all"])
+    with pytest.raises(ValueError, match="policy.head_pool='attention'.*removed"):  # a tool's --override
+        saved_policy_config(None, ["policy.head_pool=attention"])
     assert "keypose_samples" not in recipe_config("fsail", ["policy.keypose_samples=arrivals"]).policy

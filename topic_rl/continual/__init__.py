@@ -3,11 +3,12 @@
 Example:
     >>> from topic_rl.continual import STRATEGIES
     >>> sorted(STRATEGIES)
-    ['ewc', 'finetune', 'joint', 'lora', 'packnet', 'replay', 'sprompts', 'topic', 'tsp']
+    ['ewc', 'finetune', 'frozen', 'joint', 'lora', 'packnet', 'replay', 'sprompts', 'topic', 'tsp']
 """
 
 from topic_rl.continual.base import Finetune, MixedSource, Strategy
 from topic_rl.continual.ewc import EWC
+from topic_rl.continual.frozen import Frozen
 from topic_rl.continual.joint import Joint
 from topic_rl.continual.lora import LoRA
 from topic_rl.continual.packnet import PackNet
@@ -16,7 +17,7 @@ from topic_rl.continual.sprompts import SPrompts
 from topic_rl.continual.topic import TOPIC, TSP
 
 STRATEGIES: dict[str, type[Strategy]] = {
-    cls.name: cls for cls in (Finetune, Replay, EWC, SPrompts, TSP, TOPIC, LoRA, PackNet, Joint)
+    cls.name: cls for cls in (Finetune, Replay, EWC, SPrompts, TSP, TOPIC, LoRA, PackNet, Joint, Frozen)
 }
 
 
@@ -27,5 +28,5 @@ def make_strategy(name: str, policy, encoder, **kwargs) -> Strategy:
     return STRATEGIES[name](policy, encoder, **kwargs)
 
 
-__all__ = ["EWC", "Finetune", "Joint", "LoRA", "MixedSource", "PackNet", "Replay", "SPrompts", "STRATEGIES", "Strategy",
+__all__ = ["EWC", "Finetune", "Frozen", "Joint", "LoRA", "MixedSource", "PackNet", "Replay", "SPrompts", "STRATEGIES", "Strategy",
            "TOPIC", "TSP", "make_strategy"]

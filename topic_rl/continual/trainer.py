@@ -140,13 +140,15 @@ def batch_bc_loss(loss: LossModule, batch) -> torch.Tensor:
     return sum(losses) / len(losses)
 
 
-def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool = False) -> None:
+def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool = False,
+                      seed_templates: bool = True) -> None:
     """Fit ``policy``'s normalisation on ``partition``, its training data only.
 
     Registers the partition's state entries (names embedded by ``encoder``), fits the
     statistics of entries not fitted yet and, with ``actions``, the action head's
     per-dimension action statistics (done once, on the base session). A key-pose head also
-    seeds templates for key poses its seeded templates do not cover, in every session.
+    seeds templates for key poses its seeded templates do not cover, in every session
+    (``seed_templates=False``: not, for a policy that is not trained on them).
     """
     parts = [partition.task_buffer(t)[:] for t in partition.task_names]
     obs = [td["observation"] for td in parts]
@@ -157,7 +159,7 @@ def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool 
     head = action_head(policy)
     if actions:
         head.fit_action_normalization(torch.cat([td["action"] for td in parts]))
-    if isinstance(head, KeyPoseHead):  # templates at the (new tasks') key poses the seeded ones miss
+    if seed_templates and isinstance(head, KeyPoseHead):  # templates at the (new tasks') key poses the seeded ones miss
         head.fit_targets(parts)
 
 

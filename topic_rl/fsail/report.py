@@ -9,8 +9,9 @@
 - :class:`GridReportCallback`: a Hydra callback that writes the report when a multirun ends,
   whichever launcher ran the jobs.
 
-The ``joint`` reference sees every session's data; tables mark it and Final Improv. is never
-measured against it.
+The references are no continual methods: ``joint`` sees every session's data, ``frozen`` is
+the base policy never trained again (what keeping the base tasks and learning nothing scores);
+tables mark them and Final Improv. is never measured against them.
 
 Example:
     >>> from topic_rl.fsail.report import write_report  # doctest: +SKIP
@@ -30,7 +31,8 @@ from pathlib import Path
 
 from hydra.experimental.callback import Callback
 
-METHOD_ORDER = ("finetune", "replay", "ewc", "sprompts", "lora", "packnet", "tsp", "topic", "joint")
+METHOD_ORDER = ("finetune", "replay", "ewc", "sprompts", "lora", "packnet", "tsp", "topic", "joint", "frozen")
+REFERENCE_LABELS = {"joint": "all data", "frozen": "nothing trained after the base"}
 
 
 def load_results(root: str | Path) -> list[dict]:
@@ -125,7 +127,7 @@ def session_table(summary: dict, title: str, baseline: str = "finetune", latex: 
     rows = []
     for m in methods:
         s = summary[m]
-        label = f"{m} (reference: all data)" if s["reference"] else m
+        label = f"{m} (reference: {REFERENCE_LABELS.get(m, 'not continual')})" if s["reference"] else m
         improv = s.get("final_improv")
         improv_s = "–" if improv is None or m == baseline or s["reference"] else f"{100 * improv:+.1f}"
         rows.append([label, *[pm(v, latex) for v in s["per_session"]], pm(s["average_acc"], latex), improv_s,

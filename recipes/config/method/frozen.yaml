@@ -1,0 +1,3 @@
+# Reference: the base session's policy, never trained again (what learning nothing scores).
+name: frozen
+options: {}

@@ -1,5 +1,6 @@
 import pytest
 import torch
+from tensordict import LazyStackedTensorDict
 from torchrl.envs.utils import check_env_specs
 
 from topic_rl.envs import ManiSkillEnv, make_env
@@ -22,23 +23,47 @@ def test_check_env_specs(env_id, obs_mode, control_mode):
     env.close()
 
 
-def test_lean_step_matches_torchrl_checked_step():
-    """The step path that skips TorchRL's done completion gives what the checked path gives."""
+@pytest.mark.parametrize("obs_mode", ["state", "state_dict"])
+def test_lean_step_matches_torchrl_checked_step(obs_mode):
+    """The lean step path (no done completion, the env's own step_mdp and step_and_maybe_reset)
+    gives what TorchRL's checked, generic path gives: every entry, across resets, with an extra
+    policy output carried to the next root, in both rollout loops."""
+
+    def policy(td):  # random actions and an extra output, which step_mdp keeps in the root
+        td.set("memory", td.get("memory", torch.zeros(())) + 1)
+        return env.rand_action(td)
+
+    def late(td):  # an output from the third step on: the steps' keys differ, tensordict stacks them
+        if td["instruction"].dim() == 0 and late.calls == 2:
+            td.set("late", torch.ones(()))
+        late.calls += 1
+        return env.rand_action(td)
+
     rollouts = []
     for checks in (False, True):
-        env = ManiSkillEnv("PickCube-v1", obs_mode="state", control_mode="pd_ee_delta_pose",
+        env = ManiSkillEnv("PickCube-v1", obs_mode=obs_mode, control_mode="pd_ee_delta_pose",
                            max_episode_steps=6)
         env.run_type_checks = checks
+        late.calls = 0
+        assert (env._step_mdp == env._next_root) is not checks  # the lean path is the one taken
         env.set_seed(3)
         torch.manual_seed(0)
-        rollouts.append(env.rollout(14, break_when_any_done=False))  # two resets inside
+        rollouts.append(env.rollout(14, policy, break_when_any_done=False))  # two resets inside
+        rollouts.append(env.rollout(9, policy, break_when_any_done=True))  # stops at the limit
+        rollouts.append(env.rollout(4))  # random actions
+        rollouts.append(env.rollout(5, late, break_when_any_done=False))  # steps with other keys
         env.close()
-    lean, checked = rollouts
-    assert set(lean.keys(True, True)) == set(checked.keys(True, True))
-    for key in checked.keys(True, True):
-        assert lean[key].shape == checked[key].shape and lean[key].dtype == checked[key].dtype, key
-        assert torch.equal(lean[key], checked[key]), key
-    assert lean["next", "done"].sum() == 2 and lean["next", "reward"].shape == (14, 1)
+    n = len(rollouts) // 2
+    for lean, checked in zip(rollouts[:n], rollouts[n:]):
+        assert type(lean) is type(checked)
+        assert set(lean.keys(True, True)) == set(checked.keys(True, True))
+        for key in checked.keys(True, True):
+            assert lean[key].shape == checked[key].shape and lean[key].dtype == checked[key].dtype, key
+            assert torch.equal(lean[key], checked[key]), key
+    assert rollouts[0]["next", "done"].sum() == 2 and rollouts[0]["next", "reward"].shape == (14, 1)
+    assert rollouts[0]["memory"].tolist() == list(range(1, 15))  # carried step to step, reset too
+    assert rollouts[1].batch_size == (6,)
+    assert isinstance(rollouts[3], LazyStackedTensorDict)  # as TorchRL's maybe_dense_stack gives
 
 
 def test_time_limit_truncates():

@@ -214,6 +214,9 @@ def test_keypose_policy_uses_its_own_loss(tiny_suite, encoder):
     out["loss_bc"].backward()
     assert {"loss_pose", "loss_near", "loss_anchor", "loss_gripper"} <= set(out.keys())
     assert policy.module[-1].module.proto_pos.grad is not None
+    heavy = BCTrainer(policy, BCConfig(gripper_weight=4.0, progress=False)).loss  # a recipe's train.gripper_weight
+    assert heavy.gripper_weight == 4.0 and loss.gripper_weight == 1.0
+    assert torch.isclose(heavy(td)["loss_gripper"], 4 * out["loss_gripper"])
 
 
 def test_camera_observations_are_refused_for_key_poses(tiny_suite, encoder):

@@ -27,9 +27,10 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase, is_tensor_collection
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import _make_compatible_policy
 
 import topic_rl.envs.vulkan  # noqa: F401  (sets up Vulkan before sapien loads)
 
@@ -59,6 +60,38 @@ def _to_td(obs: Any, batch_size: torch.Size, batched: bool) -> Any:
             {k: _to_td(v, batch_size, batched) for k, v in obs.items()}, batch_size=batch_size
         )
     return obs if batched else obs[0]
+
+
+
+def _stack_steps(steps: list, dim: int) -> TensorDictBase | None:
+    """The rollout's step TensorDicts stacked along ``dim`` into one TensorDict, the result of
+    ``torch.stack`` (and of TorchRL's ``maybe_dense_stack``) on them, built from their entries
+    directly: every step of this env has the same keys and shapes, which tensordict's stack
+    re-checks item by item (about 4x the cost, at every rollout). ``None`` where a step differs
+    (a policy output present at some steps only, a non-tensor entry): then tensordict stacks."""
+    first = steps[0]
+    if type(first) is not TensorDict:
+        return None
+    keys = first._tensordict.keys()
+    out = {}
+    for key, value in first._tensordict.items():
+        try:
+            values = [step._tensordict[key] for step in steps]
+        except (KeyError, AttributeError):
+            return None
+        if type(value) is TensorDict:
+            value = _stack_steps(values, dim)
+            if value is None:
+                return None
+        elif isinstance(value, torch.Tensor) and not is_tensor_collection(value):
+            value = torch.stack(values, dim)
+        else:
+            return None
+        out[key] = value
+    if any(step._tensordict.keys() != keys for step in steps):
+        return None
+    batch_size = first.batch_size[:dim] + (len(steps),) + first.batch_size[dim:]
+    return TensorDict._new_unsafe(out, batch_size=batch_size, device=first.device)
 
 
 class ManiSkillEnv(EnvBase):
@@ -319,6 +352,74 @@ class ManiSkillEnv(EnvBase):
         if self.run_type_checks:
             return super()._step_proc_data(next_tensordict_out)
         return next_tensordict_out
+
+    # ------------------------------------------------------------------ the rollout step path
+    # `rollout` and the collectors call `step_and_maybe_reset` at every step. TorchRL's generic
+    # version walks its key trees (`_StepMDP`) and re-checks shapes and partial steps; this env
+    # knows its keys (`_step` writes exactly its specs' entries), so it builds the next root in
+    # one pass. Anything unusual (type checks on, a preset "next", partial steps, another device
+    # or batch size, post-step hooks, a lazy stack) takes TorchRL's own path.
+    _NOT_CARRIED = frozenset(("next", "done", "terminated", "truncated", "_reset", "reward"))
+
+    @property
+    def _step_mdp(self):
+        if self.run_type_checks:
+            return super()._step_mdp
+        return self._next_root
+
+    def _next_root(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """TorchRL's ``step_mdp`` (``exclude_action=False``, ``keep_other=True``) for this env's
+        keys: the root entries but ``next``, the done flags and the reward, then ``next``'s
+        entries but the reward (nested ones shallow-copied, as TorchRL does)."""
+        if type(tensordict) is not TensorDict:
+            return super()._step_mdp(tensordict)
+        items = {}
+        for source, skip in ((tensordict, self._NOT_CARRIED), (tensordict._get_str("next", None), ("reward",))):
+            for key, value in source.items():
+                if key not in skip:
+                    items[key] = value.copy() if is_tensor_collection(value) else value
+        return TensorDict._new_unsafe(items, batch_size=tensordict.batch_size, device=tensordict.device)
+
+    def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        if (self.run_type_checks or type(tensordict) is not TensorDict or self._post_step_mdp_hooks is not None
+                or tensordict.batch_size != self.batch_size or tensordict.device != self.device
+                or "next" in tensordict.keys() or "_step" in tensordict.keys()):
+            return super()._step_and_maybe_reset(tensordict)
+        tensordict._set_str("next", self._step(tensordict), validated=True, inplace=False)
+        return tensordict, self.maybe_reset(self._next_root(tensordict))
+
+    def rollout(self, max_steps: int, policy=None, callback=None, *, auto_reset: bool = True,
+                break_when_any_done: bool | None = None, tensordict: TensorDictBase | None = None,
+                trust_policy: bool = False, **kwargs) -> TensorDictBase:
+        """TorchRL's ``EnvBase.rollout``, the same arguments and the same result; with this env's
+        plain options (no callback, ``actions``, ``out``, device casts, ``break_when_all_done``,
+        type checks) the steps are stacked by ``_stack_steps``, TorchRL's own rollout otherwise."""
+        plain = {k: v for k, v in kwargs.items() if v not in (None, False)} == {}
+        if not plain or callback is not None or self.run_type_checks:
+            return super().rollout(max_steps, policy, callback, auto_reset=auto_reset, tensordict=tensordict,
+                                   break_when_any_done=break_when_any_done, trust_policy=trust_policy, **kwargs)
+        if policy is None:
+            policy = self.rand_action
+        else:
+            policy = _make_compatible_policy(policy, self.observation_spec, env=self, fast_wrap=True,
+                                             trust_policy=trust_policy)
+        if auto_reset:
+            tensordict = self.reset(tensordict)
+        elif tensordict is None:
+            raise RuntimeError("tensordict must be provided when auto_reset is False")
+        else:
+            tensordict = self.maybe_reset(tensordict)
+        loop = dict(tensordict=tensordict, auto_cast_to_device=False, max_steps=max_steps, policy=policy,
+                    policy_device=None, env_device=self.device, storing_device=None, callback=None)
+        if break_when_any_done is None or break_when_any_done:
+            steps = self._rollout_stop_early(break_when_any_done=True, break_when_all_done=False, **loop)
+        else:
+            steps = self._rollout_nonstop(**loop)
+        dim = len(tensordict.batch_size)
+        stacked = _stack_steps(steps, dim)
+        if stacked is None:
+            return LazyStackedTensorDict.maybe_dense_stack(steps, dim)
+        return stacked
 
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform random action within the controller's bounds (cheaper than spec.rand)."""

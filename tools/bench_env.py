@@ -55,6 +55,25 @@ def torchrl_steps_per_s(env, actions: torch.Tensor) -> tuple[float, float]:
     return len(actions) / (time.perf_counter() - t0), len(actions) / (time.process_time() - c0)
 
 
+def overhead_us_per_step(env, actions: torch.Tensor, rounds: int = 5) -> float:
+    """The wrapper's rollout cost per step, microseconds, with ManiSkill's step stubbed out
+    (a recorded, non-terminal step returned at once): what TorchRL and the wrapper add to each
+    simulator step. Median over ``rounds``; the env's own ``step`` is restored after."""
+    inner = env.maniskill_env
+    obs, reward, terminated, truncated, info = inner.step(actions[0][None])
+    recorded = (obs, reward, torch.zeros_like(terminated), torch.zeros_like(truncated), info)
+    inner.step = lambda action: recorded  # an instance attribute shadows the wrapper's method
+    try:
+        times = []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            env.rollout(len(actions), ReplayPolicy(actions), break_when_any_done=False)
+            times.append((time.perf_counter() - t0) / len(actions) * 1e6)
+    finally:
+        del inner.step
+    return statistics.median(times)
+
+
 def make_envs(env_id: str, obs_mode: str, control_mode: str, max_episode_steps: int):
     """Raw ManiSkill and the wrapper on the same task; the wrapper resets with seeds 0, 1, ..."""
     import gymnasium as gym
@@ -99,6 +118,9 @@ def main() -> None:
         print(f"raw {rw:.0f} steps/s ({rc:.0f} per CPU second)   torchrl {tw:.0f} steps/s ({tc:.0f})   "
               f"ratio {tw / rw:.3f} ({tc / rc:.3f})")
 
+    overhead = overhead_us_per_step(wrapped, actions[:1000])
+    print(f"wrapper overhead with the simulator stubbed out: {overhead:.1f} us per step")
+
     def median(values) -> float:
         return round(statistics.median(values), 3)
 
@@ -111,6 +133,8 @@ def main() -> None:
         "ratio": median(t[0] / r[0] for r, t in zip(raw_rates, rl_rates)),
         "cpu_ratio": median(t[1] / r[1] for r, t in zip(raw_rates, rl_rates)),
         "round_ratios": [round(t[0] / r[0], 3) for r, t in zip(raw_rates, rl_rates)],
+        "overhead_us_per_step": round(overhead, 1),
+        "overhead_over_raw_step": round(overhead / (1e6 / median(r[0] for r in raw_rates)), 4),
     }))
 
 

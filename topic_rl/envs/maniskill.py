@@ -62,7 +62,6 @@ def _to_td(obs: Any, batch_size: torch.Size, batched: bool) -> Any:
     return obs if batched else obs[0]
 
 
-
 def _stack_steps(steps: list, dim: int) -> TensorDictBase | None:
     """The rollout's step TensorDicts stacked along ``dim`` into one TensorDict, the result of
     ``torch.stack`` (and of TorchRL's ``maybe_dense_stack``) on them, built from their entries

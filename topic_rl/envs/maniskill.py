@@ -66,7 +66,7 @@ def _stack_steps(steps: list, dim: int) -> TensorDictBase | None:
     """The rollout's step TensorDicts stacked along ``dim`` into one TensorDict, the result of
     ``torch.stack`` (and of TorchRL's ``maybe_dense_stack``) on them, built from their entries
     directly: every step of this env has the same keys and shapes, which tensordict's stack
-    re-checks item by item (about 4x the cost, at every rollout). ``None`` where a step differs
+    re-checks item by item at every rollout. ``None`` where a step differs
     (a policy output present at some steps only, a non-tensor entry): then tensordict stacks."""
     first = steps[0]
     if type(first) is not TensorDict:
@@ -393,7 +393,8 @@ class ManiSkillEnv(EnvBase):
         """TorchRL's ``EnvBase.rollout``, the same arguments and the same result; with this env's
         plain options (no callback, ``actions``, ``out``, device casts, ``break_when_all_done``,
         type checks) the steps are stacked by ``_stack_steps``, TorchRL's own rollout otherwise."""
-        plain = {k: v for k, v in kwargs.items() if v not in (None, False)} == {}
+        # identity tests: an `actions` tensor or an `out` TensorDict must not be compared by value
+        plain = all(v is None or v is False for v in kwargs.values())
         if not plain or callback is not None or self.run_type_checks:
             return super().rollout(max_steps, policy, callback, auto_reset=auto_reset, tensordict=tensordict,
                                    break_when_any_done=break_when_any_done, trust_policy=trust_policy, **kwargs)

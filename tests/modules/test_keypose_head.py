@@ -377,37 +377,3 @@ def test_holding_anchors_move_the_held_object_to_where_the_demo_put_it():
     free = obs.clone()
     free["agent", "qpos"][0, -2:] = 0.04
     assert head.distribution(features, mask, free)["tcp_allowed"].all()
-
-
-@pytest.mark.parametrize("assignment", ["mixture", "fit"])
-def test_fit_assignment_moves_the_choice_to_the_template_that_fits(tiny_suite, encoder, assignment):
-    """A template the head is sure of (a base task's) that fits a new key pose worse than
-    another seeded one: under the mixture the sure one takes the key pose's gradient (a shared
-    template is rewritten) and the choice gets none (the posterior is the prior); under
-    ``fit`` the template that fits is trained and chosen more, the sure one barely touched."""
-    obs = _obs()
-    policy = _keypose_policy(tiny_suite, encoder, obs)
-    head = policy.module[-1].module
-    td = TensorDict({"observation": obs, "instruction": torch.zeros(2, dtype=torch.long),
-                     "action_is_pad": torch.zeros(2, 1, dtype=torch.bool)}, [2])
-    with torch.no_grad():
-        head.template_used[:2] = True
-        head.proto_pos[1] = head.proto_pos[0] + torch.tensor([0.015, 0.0, 0.0])  # 1.5 cm from the target
-        head.proto_rot[1] = head.proto_rot[0]
-        head.proto_gripper[:2] = torch.tensor([-2.0, 2.0])  # 0 closes (the target's), 1 opens
-        head.proto_logits.bias.view(1, -1)[0, 1] += 15.0  # and the head is sure of template 1
-        td["action_chunk"] = torch.zeros(2, 1, 8)
-        _, dist = _decisions(policy, td)
-        frame = int(dist["frame_logp"][0, 0].argmax())
-        target = dist["candidates"][:, 0, 0, frame, 0]  # template 0 through the frame chosen
-        td["action_chunk"] = torch.cat([target, -torch.ones(2, 1)], -1)[:, None]
-    loss = KeyPoseLoss(policy, assignment=assignment, translate=0.0)
-    loss(td)["loss_bc"].backward()
-    grip = head.proto_gripper.grad[:2].abs()
-    toward = -head.proto_logits.bias.grad.view(1, -1)[0, :2]  # > 0: a step raises the template's logit
-    if assignment == "fit":  # template 0 is trained and chosen more, the sure one barely touched
-        assert grip[0] > 3 * grip[1] and toward[0] > 0.1 and toward[1] < -0.1
-    else:  # the sure template is rewritten toward the key pose; the choice has no gradient
-        assert grip[1] > 3 * grip[0] and toward.abs().max() < 1e-3
-    with pytest.raises(ValueError, match="assignment must be one of"):
-        KeyPoseLoss(policy, assignment="hard")

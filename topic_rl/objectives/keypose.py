@@ -9,15 +9,6 @@ error and the gripper's; ``o`` the offset template), so training settles on one 
 anchor and one template per phase instead of averaging several, and inference takes the
 most likely candidate.
 
-That mixture's share of a key pose among the candidates is their posterior, which carries the
-head's own probabilities: a template the head is sure of (a base task's) takes a new task's key
-pose even where another seeded template fits it better, so a few-shot session rewrites the
-shared template instead of moving the choice (the choice's gradient, prior minus posterior,
-vanishes when the prior dominates). ``assignment="fit"`` shares each key pose by the fit
-alone, ``softmax(-err / tau)`` over the candidates the head may choose, and trains the choice
-toward that share by cross-entropy and each candidate by its share of the error (hard EM
-with a flat prior).
-
 With one demo every frame explains the key pose (some offset always fits), so the choice is
 a prior's: ``near_weight`` charges each frame its distance (cm) from the target, the world
 and tcp frames ``world_penalty`` metres more (PushCube's goals lie beside the world origin;
@@ -61,7 +52,6 @@ from topic_rl.modules.keypose_head import (
 from topic_rl.modules.policy import split_at_head
 
 ACTION_KEY = "action_chunk"
-ASSIGNMENTS = ("mixture", "fit")
 PAD_KEY = "action_is_pad"
 
 
@@ -72,11 +62,8 @@ class KeyPoseLoss(LossModule):
     def __init__(self, policy: TensorDictSequential, *, tau: float = 1.0, rot_weight: float = 1.0,
                  near_weight: float = 0.05, world_penalty: float = 0.2, rotating_penalty: float = 0.01,
                  anchor_weight: float = 0.5, gripper_weight: float = 1.0, translate: float = 0.1,
-                 object_shift: float = 0.0, assignment: str = "mixture"):
+                 object_shift: float = 0.0):
         super().__init__()
-        if assignment not in ASSIGNMENTS:
-            raise ValueError(f"assignment must be one of {ASSIGNMENTS}, got {assignment!r}")
-        self.assignment = assignment
         self.front, self.head_in_keys, self.head = split_at_head(policy, KeyPoseHead, "KeyPoseLoss")
         self.tau, self.rot_weight = tau, rot_weight
         self.near_weight, self.world_penalty = near_weight, world_penalty
@@ -106,14 +93,7 @@ class KeyPoseLoss(LossModule):
         logit = dist["gripper_logit"].expand(*is_open.shape, -1)  # [*B, K, P]
         grip_err = F.binary_cross_entropy_with_logits(logit, is_open[..., None].expand_as(logit), reduction="none")
         err = err + self.gripper_weight * grip_err[..., None, None, :]
-        joint = joint_logp(dist).flatten(-3)  # [*B, K, N]
-        err = err.flatten(-3)
-        if self.assignment == "mixture":
-            pose = -self.tau * torch.logsumexp(joint - err / self.tau, -1)  # [*B, K]
-        else:  # "fit": each candidate's share of the key pose by its fit alone
-            allowed = joint > -1e6  # masked anchors and unseeded templates are no candidates
-            share = torch.softmax((-err / self.tau).masked_fill(~allowed, float("-inf")), -1).detach()
-            pose = (share * err).sum(-1) - self.tau * (share * joint.masked_fill(~allowed, 0.0)).sum(-1)
+        pose = -self.tau * torch.logsumexp((joint_logp(dist) - err / self.tau).flatten(-3), -1)  # [*B, K]
         loss_pose = (pose * valid).sum() / denom
 
         # nearest-frame prior on the frame pointer

@@ -211,3 +211,54 @@ def test_action_normalization_fits_on_the_partition_and_the_loss_counts_in_its_u
     assert torch.allclose(loss(pred, target), (pred - target).abs() / head.action_scale)
     with pytest.raises(ValueError, match="loss_function must be one of"):
         NormalizedActionLoss(head, "huber")
+
+
+def test_a_later_sessions_template_inherits_the_choice_of_the_one_claiming_its_key_pose(
+        encoder, demo_cache, tiny_suite):
+    """A template seeded in an incremental session takes the choice logits of the earlier
+    template the loss's posterior gives its key pose, a margin lower: the new template then
+    wins its own key pose, and every earlier task's prediction stays as it was."""
+    import copy
+
+    from topic_rl.continual.trainer import INHERIT_MARGIN, inherit_template_choice
+    from topic_rl.data.buffers import ActionTargets
+    from topic_rl.objectives.keypose import KeyPoseLoss
+
+    buffers = build_session_buffers(tiny_suite, shots=1, horizon=ActionTargets("keypose", 1), root=demo_cache)
+    base, new = buffers.partition(0), buffers.partition(1)
+    torch.manual_seed(0)
+    policy = make_policy(tiny_suite.instructions, encoder, [], action_dim=7, horizon=1, width=32, depth=1,
+                         action="keypose", positions="tcp")
+    fit_normalization(policy, base, encoder, actions=True)
+    BCTrainer(policy, BCConfig(steps=150, batch_size=32, lr=1e-3, warmup_steps=5, progress=False)).fit(base)
+    head = action_head(policy)
+    earlier = head.template_used.clone()
+    base_data = [base.task_buffer(t)[:] for t in base.task_names]
+    with torch.no_grad():
+        acted = [policy(td.clone())["action_chunk"] for td in base_data]
+
+    plain = copy.deepcopy(policy)  # seeded, not inherited
+    fit_normalization(plain, new, encoder, seed_templates=False)
+    parts = [new.task_buffer("PickCube")[:]]
+    sources = action_head(plain).fit_targets(parts)
+    assert sources, "PickCube's key poses need templates of their own"
+    fit_normalization(policy, new, encoder)  # seeds the same templates, and inherits
+    assert torch.equal(head.template_used, action_head(plain).template_used)
+
+    def posterior(p):
+        loss = KeyPoseLoss(p).eval()
+        post = loss.template_posterior(parts[0]).exp()  # [N, 1, P]
+        return torch.stack([post[n, k, t] for t, (_, n, k) in sources.items()])
+
+    # each new template wins its own key pose: it fits it (an earlier one did not, within
+    # tolerance) and starts only the margin below the earlier template that claimed it
+    assert posterior(policy).min() > 0.5
+    claimants = inherit_template_choice(copy.deepcopy(plain), parts, sources, earlier)
+    assert all(earlier[c] for c in claimants.values())
+    rows = [r for t in sources for r in head.template_rows(t)]
+    src = [r for t in sources for r in head.template_rows(claimants[t])]
+    bias = head.proto_logits.bias
+    assert torch.allclose(bias[rows], bias[src] - INHERIT_MARGIN)
+    with torch.no_grad():  # an earlier task acts as before: the inherited templates stay below
+        for td, before in zip(base_data, acted):
+            assert torch.equal(policy(td.clone())["action_chunk"], before)

@@ -30,10 +30,6 @@ def _stream(suite, cache):
     return FSAILStream(suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1), root=cache)
 
 
-def head_rows(strategy, template: int) -> list[int]:
-    return action_head(strategy.policy).template_rows(template)
-
-
 def test_lora_adapts_the_new_task_and_leaves_every_other_task_bit_identical(tiny_suite, demo_cache, encoder):
     strategy = _strategy(tiny_suite, encoder, rank=4)
     obs = {}
@@ -56,15 +52,11 @@ def test_lora_adapts_the_new_task_and_leaves_every_other_task_bit_identical(tiny
         assert (out["task_index"] == strategy.slots[task]).all()
         assert torch.equal(out["action_chunk"], before[task])
     # the base policy's own parameters never moved (but for the templates seeded for the new
-    # task's key poses, in slots no base task was given, and those slots' inherited choice
-    # logits); the new task acts with its own weights
+    # task's key poses, in slots no base task was given); the new task acts with its own weights
     changed = [k for k, p in strategy.policy.named_parameters() if not torch.equal(frozen[k], p)]
-    logits = [k for k in changed if ".proto_logits." in k]
-    assert changed and all(k in strategy.template_names for k in changed if k not in logits)
+    assert changed and all(k in strategy.template_names for k in changed)
     params = dict(strategy.policy.named_parameters())
-    assert all(torch.equal(frozen[k][used], params[k][used]) for k in changed if k not in logits)
-    rows = torch.tensor([r for t in used.nonzero().flatten().tolist() for r in head_rows(strategy, t)])
-    assert all(torch.equal(frozen[k][rows], params[k][rows]) for k in logits)
+    assert all(torch.equal(frozen[k][used], params[k][used]) for k in changed)
     new = policy(obs["PickCube"].clone())
     assert (new["task_index"] == strategy.slots["PickCube"]).all()
     assert not torch.equal(new["action_chunk"], strategy.policy(obs["PickCube"].clone())["action_chunk"])

@@ -99,15 +99,13 @@ class Strategy:
         self.base_cfg = base or BCConfig()
         self.session_cfg = session or BCConfig(steps=300, warmup_steps=20)
         self.trained_steps = 0  # over all sessions, for the logger's step axis
-        self.inherited: dict[int, int] = {}  # this session's templates that took a claimant's choice
 
     # ------------------------------------------------------------------ session hooks
     def begin_session(self, session) -> None:
         """Register the new tasks' state entries and fit their normalisation (and, in the base
         session, the action normalisation: later sessions keep it)."""
-        # templates seeded now that took an earlier template's choice: {template: claimant}
-        self.inherited = fit_normalization(self.policy, session.partition, self.encoder,
-                                           actions=session.index == 0 and self.base_cfg.action_norm)
+        fit_normalization(self.policy, session.partition, self.encoder,
+                          actions=session.index == 0 and self.base_cfg.action_norm)
 
     def training_source(self, session):
         """What :meth:`fit` samples from (default: the session's own partition)."""

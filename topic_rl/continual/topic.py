@@ -55,7 +55,7 @@ from torch import nn
 
 from topic_rl.continual.base import Strategy, require_positive
 from topic_rl.continual.ces import TaskRelationGraph
-from topic_rl.continual.trainer import INHERIT_MARGIN, BCTrainer
+from topic_rl.continual.trainer import BCTrainer
 from topic_rl.data.buffers import SessionPartition
 from topic_rl.modules.keypose_head import KEYPOSE_TEMPLATE_PARAMS
 from topic_rl.modules.policy import (
@@ -204,16 +204,11 @@ class TSP(Strategy):
         """Key-pose templates seeded for this session's tasks (in free slots, which no earlier
         task uses) go into every stored W: the new task's training starts from the current
         head, and the merge mixes ``W_base`` and the graph's heads, which would otherwise hold
-        those slots' unseeded values. A slot that inherited a claimant's choice logits
-        (``self.inherited``) inherits them in each W from that W's claimant."""
+        those slots' unseeded values."""
         if not slots.any():
             return
         own = dict(self.policy.named_parameters())
         names = [n for n in self.weight_names if n.rsplit(".", 1)[-1] in KEYPOSE_TEMPLATE_PARAMS]
-        inherited = self.inherited
-        rows = torch.tensor([r for t in inherited for r in head.template_rows(t)], dtype=torch.long)
-        src = torch.tensor([r for t, c in inherited.items() for r in head.template_rows(c)], dtype=torch.long)
-        logits = [n for n in self.weight_names if n.endswith(("proto_logits.weight", "proto_logits.bias"))]
         stored = [self.w_base, self.current, *self.graph.weights, *self.slot_weights]
         for weights in stored:
             if weights is None:
@@ -221,8 +216,6 @@ class TSP(Strategy):
             flat = weights.flatten_keys(".")
             for name in names:
                 flat[name][slots] = own[name][slots]
-            for name in logits:
-                flat[name][rows] = flat[name][src] - (INHERIT_MARGIN if name.endswith("bias") else 0.0)
             weights.update(flat.unflatten_keys("."))
 
     def train_module(self, session) -> nn.Module:

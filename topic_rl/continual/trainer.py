@@ -144,16 +144,14 @@ def batch_bc_loss(loss: LossModule, batch) -> torch.Tensor:
 
 
 def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool = False,
-                      seed_templates: bool = True) -> dict[int, int]:
+                      seed_templates: bool = True) -> None:
     """Fit ``policy``'s normalisation on ``partition``, its training data only.
 
     Registers the partition's state entries (names embedded by ``encoder``), fits the
     statistics of entries not fitted yet and, with ``actions``, the action head's
     per-dimension action statistics (done once, on the base session). A key-pose head also
     seeds templates for key poses its seeded templates do not cover, in every session
-    (``seed_templates=False``: not, for a policy that is not trained on them); one seeded
-    where templates were seeded before inherits the choice of the template that claims its
-    key pose (:func:`inherit_template_choice`). Returns ``{template: claimant}`` of those.
+    (``seed_templates=False``: not, for a policy that is not trained on them).
     """
     parts = [partition.task_buffer(t)[:] for t in partition.task_names]
     obs = [td["observation"] for td in parts]
@@ -165,42 +163,7 @@ def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool 
     if actions:
         head.fit_action_normalization(torch.cat([td["action"] for td in parts]))
     if seed_templates and isinstance(head, KeyPoseHead):  # templates at the (new tasks') key poses the seeded ones miss
-        before = head.template_used.clone()
-        sources = head.fit_targets(parts)
-        if before.any() and sources:
-            return inherit_template_choice(policy, parts, sources, before)
-    return {}
-
-
-INHERIT_MARGIN = 1.0  # nats a later session's template starts below the one claiming its key pose
-
-
-@torch.no_grad()
-def inherit_template_choice(policy: nn.Module, parts: list[TensorDictBase],
-                            sources: dict[int, tuple[int, int, int]], earlier: torch.Tensor,
-                            margin: float = INHERIT_MARGIN) -> dict[int, int]:
-    """Each template seeded in a later session (``sources``: template -> (part, sample, k),
-    as :meth:`KeyPoseHead.fit_targets` returns them) takes the choice logits of the
-    ``earlier`` template the BC loss's posterior gives its key pose, ``margin`` nats lower
-    (:meth:`KeyPoseHead.inherit_choice`). Returns ``{template: claimant}``."""
-    head = action_head(policy)
-    loss = KeyPoseLoss(policy)
-    was_training = policy.training
-    policy.eval()
-    loss.eval()  # no augmentation
-    claimants = {}
-    try:
-        for part in sorted({p for p, _, _ in sources.values()}):
-            mine = [(t, n, k) for t, (p, n, k) in sources.items() if p == part]
-            td = parts[part][torch.tensor([n for _, n, _ in mine])]
-            post = loss.template_posterior(td).masked_fill(~earlier, float("-inf"))  # [S, K, P]
-            for i, (template, _, k) in enumerate(mine):
-                claimants[template] = int(post[i, k].argmax())
-    finally:
-        policy.train(was_training)
-    for template, claimant in claimants.items():
-        head.inherit_choice(template, claimant, margin)
-    return claimants
+        head.fit_targets(parts)
 
 
 def sampler_generators(source) -> list[torch.Generator]:

@@ -241,7 +241,7 @@ class KeyPoseHead(ChunkHead):
         """Nothing to normalise: key poses are metres and rotations in the observation's frames."""
 
     @torch.no_grad()
-    def fit_targets(self, parts: list[TensorDictBase]) -> dict[int, tuple[int, int, int]]:
+    def fit_targets(self, parts: list[TensorDictBase]) -> None:
         """Start templates where the demos' key poses are (``parts``: training samples with
         ``observation`` and ``action_chunk [N, K, 8]``, one TensorDict per task): whole
         templates, a key pose's offset from its nearest object or goal position with its
@@ -250,23 +250,18 @@ class KeyPoseHead(ChunkHead):
         loss has no gradient half a turn away, so a template must not start at the identity
         when the gripper points down). Called again in a later session, it seeds free
         templates for the new tasks' key poses that the seeded ones do not cover, and leaves
-        the others as they are. Deterministic. Returns where each template seeded now came
-        from: ``{template: (part, sample, k)}``, the sample's ``k``-th key pose."""
-        sources: dict[int, tuple[int, int, int]] = {}
-        self._seed_templates(parts, sources=sources)
-        return sources
+        the others as they are. Deterministic."""
+        self._seed_templates(parts)
 
     @torch.no_grad()
-    def _seed_templates(self, parts: list[TensorDictBase], tolerance: float = 1.0,
-                        sources: dict[int, tuple[int, int, int]] | None = None) -> list[int]:
+    def _seed_templates(self, parts: list[TensorDictBase], tolerance: float = 1.0) -> list[int]:
         """Seed free templates at the key poses of ``parts`` that no seeded template covers
         (``keypose_errors`` above ``tolerance``: 1 = 1 cm or about 0.5 rad; or the other
         gripper command), by farthest-point sampling taken in turn over the parts (one part
         per task: a task whose demos have many distinct key poses does not take the slots
         of the others), using at most half the free templates (later sessions keep the rest).
-        Deterministic; returns the templates seeded (and writes into ``sources`` the
-        ``(part, sample, k)`` each was seeded from)."""
-        offsets, grips, owner, local = [], [], [], []
+        Deterministic; returns the templates seeded."""
+        offsets, grips, owner = [], [], []
         for part, td in enumerate(parts):
             targets = td["action_chunk"].reshape(-1, td["action_chunk"].shape[-1]).float()
             layout = frame_layout(td["observation"], self.max_entry_dim)
@@ -284,11 +279,9 @@ class KeyPoseHead(ChunkHead):
             offsets.append(torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1))
             grips.append(targets[:, 7])
             owner.append(torch.full((len(rel),), part))
-            local.append(torch.arange(len(rel)))  # sample * k + key pose, within the part
         if not offsets:
             return []
-        offsets, grips, owner, local = torch.cat(offsets), torch.cat(grips), torch.cat(owner), torch.cat(local)
-        horizons = [td["action_chunk"].shape[-2] for td in parts]
+        offsets, grips, owner = torch.cat(offsets), torch.cat(grips), torch.cat(owner)
         templates = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
         used = self.template_used.nonzero().flatten().tolist()
         free = (~self.template_used).nonzero().flatten().tolist()
@@ -314,33 +307,8 @@ class KeyPoseHead(ChunkHead):
             self.proto_gripper[slot] = 2.0 if grips[i] > 0 else -2.0
             self.template_used[slot] = True
             seeded.append(slot)
-            if sources is not None:
-                k = horizons[int(owner[i])]
-                sources[slot] = (int(owner[i]), int(local[i]) // k, int(local[i]) % k)
             gap = torch.minimum(gap, errors(offsets[i][None], opens[i], offsets, opens))
         return seeded
-
-    def template_rows(self, template: int) -> list[int]:
-        """The rows of ``proto_logits`` that score ``template``, one per key pose ``k``."""
-        return [k * self.prototypes + template for k in range(self.horizon)]
-
-    @torch.no_grad()
-    def inherit_choice(self, template: int, claimant: int, margin: float = 1.0) -> None:
-        """Make a template seeded in a later session as likely as the one that claims its
-        key pose, less ``margin`` nats, wherever the head looks: its ``proto_logits`` rows
-        become the claimant's, its bias ``margin`` lower.
-
-        A template seeded in an incremental session starts with untrained logits, many nats
-        below the earlier sessions' templates on every input, and the mixture's posterior
-        follows that prior: the new task's key pose is then fitted by rewriting the earlier
-        template that claims it, not by choosing the new one (docs/experiments/
-        2026-12-21-fit-assignment.md). Inherited, the new template wins its key pose by the
-        fit, and since it stays below the claimant everywhere by the margin, no earlier
-        task's most likely candidate changes.
-        """
-        for row, src in zip(self.template_rows(template), self.template_rows(claimant)):
-            self.proto_logits.weight[row] = self.proto_logits.weight[src]
-            self.proto_logits.bias[row] = self.proto_logits.bias[src] - margin
 
     @staticmethod
     def _held_targets(observation: TensorDictBase, layout: FrameLayout, targets: torch.Tensor) -> torch.Tensor:

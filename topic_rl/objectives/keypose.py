@@ -87,7 +87,12 @@ class KeyPoseLoss(LossModule):
         valid = valid.to(target.dtype)
         denom = valid.sum().clamp_min(1.0)
 
-        err, grip_err = self.candidate_errors(dist, target)
+        err = keypose_errors(dist["candidates"], target[..., None, None, None, :7], self.rot_weight)  # [*B, K, A, F1, P]
+        is_open = (target[..., 7] > 0).to(target.dtype)
+        # a template's gripper is part of its fit to the key pose
+        logit = dist["gripper_logit"].expand(*is_open.shape, -1)  # [*B, K, P]
+        grip_err = F.binary_cross_entropy_with_logits(logit, is_open[..., None].expand_as(logit), reduction="none")
+        err = err + self.gripper_weight * grip_err[..., None, None, :]
         pose = -self.tau * torch.logsumexp((joint_logp(dist) - err / self.tau).flatten(-3), -1)  # [*B, K]
         loss_pose = (pose * valid).sum() / denom
 
@@ -116,28 +121,6 @@ class KeyPoseLoss(LossModule):
         return TensorDict({"loss_bc": total, "loss_pose": loss_pose.detach(), "loss_near": loss_near.detach(),
                            "loss_anchor": loss_anchor.detach(), "loss_gripper": loss_gripper.detach()},
                           batch_size=[])
-
-
-    def candidate_errors(self, dist: dict, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each candidate's error ``[*B, K, A, F1, P]`` against the demo's key poses ``target
-        [*B, K, 8]``, its template's gripper included, and the gripper's part ``[*B, K, P]``."""
-        err = keypose_errors(dist["candidates"], target[..., None, None, None, :7], self.rot_weight)
-        is_open = (target[..., 7] > 0).to(target.dtype)
-        # a template's gripper is part of its fit to the key pose
-        logit = dist["gripper_logit"].expand(*is_open.shape, -1)  # [*B, K, P]
-        grip_err = F.binary_cross_entropy_with_logits(logit, is_open[..., None].expand_as(logit), reduction="none")
-        return err + self.gripper_weight * grip_err[..., None, None, :], grip_err
-
-    @torch.no_grad()
-    def template_posterior(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``[*B, K, P]``: the mixture's posterior log-probability of each template for the
-        samples' key poses (anchor and frame summed out), without augmentation: which
-        template the loss would fit each key pose with."""
-        td = self.front(tensordict.clone(False))
-        dist = self.head.distribution(*(td.get(k) for k in self.head_in_keys))
-        err, _ = self.candidate_errors(dist, td.get(ACTION_KEY).float())
-        joint = joint_logp(dist) - err / self.tau  # [*B, K, A, F1, P]
-        return torch.log_softmax(torch.logsumexp(joint.flatten(-3, -2), -2), -1)
 
 
 def translate_scene(td: TensorDictBase, scale: float, generator: torch.Generator | None = None) -> None:

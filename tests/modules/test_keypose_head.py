@@ -377,3 +377,73 @@ def test_holding_anchors_move_the_held_object_to_where_the_demo_put_it():
     free = obs.clone()
     free["agent", "qpos"][0, -2:] = 0.04
     assert head.distribution(features, mask, free)["tcp_allowed"].all()
+
+
+def _seed_part(offsets, gripper=1.0, episodes=None, keyframes=None):
+    """Training samples with the object at the origin, one per key pose ``offsets [n, 3]``."""
+    quat = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    n = len(offsets)
+    obs = {"extra": {"tcp_pose": torch.cat([torch.tensor([0.0, 0, 0.3]), quat]).expand(n, 7),
+                     "obj_pose": torch.cat([torch.zeros(3), quat]).expand(n, 7)}}
+    chunk = torch.cat([offsets, quat.expand(n, 4), torch.full((n, 1), gripper)], -1)[:, None]
+    td = TensorDict({"observation": obs, "action_chunk": chunk}, [n])
+    if episodes is not None:
+        td["episode"], td["keyframe"] = episodes, keyframes
+    return td
+
+
+def test_a_task_seeds_at_most_one_template_per_key_frame():
+    """Key poses that vary from demo to demo beyond the seeding tolerance (a grasp turning
+    with the cube's yaw) get no template per variant: a task seeds at most as many templates
+    as one of its demos has key frames, and the free ones stay for the others."""
+    offsets = torch.stack([torch.tensor([0.03 * i, 0.0, 0.05 + 0.1 * (i % 2)]) for i in range(10)])
+    episodes = torch.arange(10) // 2  # 5 demos, 2 key frames each (observation indices 20 and 40)
+    keyframes = torch.tensor([20, 40]).repeat(5)
+    head = KeyPoseHead(width=32, prototypes=16)
+    head.fit_targets([_seed_part(offsets, episodes=episodes, keyframes=keyframes)])
+    assert head.template_used.sum() == 2
+    unbounded = KeyPoseHead(width=32, prototypes=16)  # samples that do not say: up to half the free ones
+    unbounded.fit_targets([_seed_part(offsets)])
+    assert unbounded.template_used.sum() == 8
+
+
+def test_a_template_closes_the_gripper_with_its_demos_command():
+    """ManiSkill's LiftPegUpright planner closes at -0.6 (the peg pivots upright in a loose
+    grip); a template seeded from such a key pose sends -0.6, not -1."""
+    head = KeyPoseHead(width=32, prototypes=4, min_move=None)
+    head.fit_targets([_seed_part(torch.tensor([[0.0, 0.0, 0.02]]), gripper=-0.6)])
+    slot = int(head.template_used.nonzero()[0])
+    assert head.proto_closed[slot].item() == pytest.approx(-0.6)
+    obs = _obs(batch=2)
+    layout = frame_layout(obs, 32)
+    pred = head(torch.randn(2, 3 + layout.num_tokens, 32), torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool), obs)
+    assert torch.allclose(pred[..., 7], torch.tensor(-0.6))
+    # a head saved before the buffer existed loads with the -1 it sent then
+    state = {k: v for k, v in head.state_dict().items() if k != "proto_closed"}
+    old = KeyPoseHead(width=32, prototypes=4)
+    old.load_state_dict(state)
+    assert (old.proto_closed == -1).all()
+
+
+def test_the_object_in_the_fingers_is_no_reference_frame():
+    """With ``held_frames=False`` the object the fingers hold gives no frame (its own pose or
+    its position with the world's axes) while held, and is one again once let go; the
+    templates are seeded from the frames that remain (here the tcp's position)."""
+    obs = _obs(batch=2)
+    obs["extra", "obj_pose"][:, :3] = obs["extra", "tcp_pose"][:, :3] - torch.tensor([0.0, 0.0, 0.08])
+    obs["agent", "qpos"][:, -2:] = torch.tensor([[0.02, 0.02], [0.04, 0.04]])  # holding; open
+    layout = frame_layout(obs, 32)
+    features = torch.randn(2, 3 + layout.num_tokens, 32)
+    mask = torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool)
+    # reference frames: the world, goal_pos, obj_pose, tcp_pose, then obj's and tcp's positions
+    for held_frames, held_p in ((False, 0.0), (True, None)):
+        head = KeyPoseHead(width=32, held_frames=held_frames)
+        p = head.distribution(features, mask, obs)["frame_logp"].exp()[:, 0]  # [B, F1]
+        assert (p[1, [2, 4]] > 0).all()
+        assert (p[0, [2, 4]] == held_p).all() if held_p is not None else (p[0, [2, 4]] > 0).all()
+    head = KeyPoseHead(width=32, prototypes=4, held_frames=False)
+    obs["extra", "goal_pos"][:] = torch.tensor([0.5, 0.5, 0.02])  # far: the tcp, 0.2 m dearer, is nearer
+    target = torch.tensor([0.0, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0, -1.0])  # 10 cm below the tcp
+    head.fit_targets([TensorDict({"observation": obs[:1], "action_chunk": target.expand(1, 1, 8)}, [1])])
+    slot = int(head.template_used.nonzero()[0])
+    assert torch.allclose(head.proto_pos[slot], torch.tensor([0.0, 0.0, -0.1]), atol=1e-6)  # from the tcp, not the peg

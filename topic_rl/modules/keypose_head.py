@@ -68,6 +68,8 @@ from topic_rl.poses import (
 )
 
 TCP_FRAME = ("extra", "tcp_pose")
+COVER_SAMPLES = 1024  # key poses a template's seeding compares, per task and template
+FRAME_PRIOR_PENALTY = 0.2  # m: the world's and the tcp's extra distance in the nearest-frame prior
 KEYPOSE_DIM = 8
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
 QPOS = ("agent", "qpos")
@@ -198,17 +200,23 @@ class KeyPoseHead(ChunkHead):
         templates: which templates are candidates: ``"seeded"`` only
             those seeded from demos so far (``template_used``), ``"all"`` every prototype,
             the unseeded ones at their random start too.
+        held_frames: ``False`` takes the object in the fingers (the nearest held one) out
+            of the reference frames while it is held: it moves with the tcp, so a key pose
+            aimed by it repeats how the object hung in the demo (a peg that pivots in the
+            hand swings differently under the executor than under the planner) rather than
+            where the tcp should go. The held object may still be the anchor.
     """
 
     def __init__(self, width: int, horizon: int = 1, max_entry_dim: int = 32, prototypes: int = 64,
                  hidden: int = 256, anchors: bool | str = "held",
-                 min_move: tuple[float, float] | None = (0.005, 0.05), templates: str = "seeded"):
+                 min_move: tuple[float, float] | None = (0.005, 0.05), templates: str = "seeded",
+                 held_frames: bool = False):
         super().__init__(width, horizon, KEYPOSE_DIM)
         if not (isinstance(anchors, bool) or anchors in ANCHORS):
             raise ValueError(f"anchors must be one of (True, False, {', '.join(map(repr, ANCHORS))}), got {anchors!r}")
         if templates not in TEMPLATES:
             raise ValueError(f"templates must be one of {TEMPLATES}, got {templates!r}")
-        self.templates = templates
+        self.templates, self.held_frames = templates, held_frames
         self.max_entry_dim, self.prototypes, self.anchors = max_entry_dim, prototypes, anchors
         self.min_move = min_move
         k = horizon
@@ -228,12 +236,17 @@ class KeyPoseHead(ChunkHead):
         self.proto_gripper = nn.Parameter(torch.zeros(prototypes))  # each template's gripper logit
         # templates seeded from demos so far; the others are free for later sessions' key poses
         self.register_buffer("template_used", torch.zeros(prototypes, dtype=torch.bool))
+        # the command a template sends when it closes the gripper: the demos' own (ManiSkill's
+        # LiftPegUpright planner closes at -0.6, a looser grip that lets the peg pivot upright)
+        self.register_buffer("proto_closed", torch.full((prototypes,), -1.0))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # a head saved before 2026-12-21 also holds the mixed offsets' gripper layer, unused
         # with chosen templates: its policies load as they acted
         for name in ("gripper.weight", "gripper.bias"):
             state_dict.pop(prefix + name, None)
+        # ... and one saved before templates kept their closed command closed at -1
+        state_dict.setdefault(prefix + "proto_closed", torch.full((self.prototypes,), -1.0))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @torch.no_grad()
@@ -257,28 +270,41 @@ class KeyPoseHead(ChunkHead):
     def _seed_templates(self, parts: list[TensorDictBase], tolerance: float = 1.0) -> list[int]:
         """Seed free templates at the key poses of ``parts`` that no seeded template covers
         (``keypose_errors`` above ``tolerance``: 1 = 1 cm or about 0.5 rad; or the other
-        gripper command), by farthest-point sampling taken in turn over the parts (one part
-        per task: a task whose demos have many distinct key poses does not take the slots
-        of the others), using at most half the free templates (later sessions keep the rest).
+        gripper command), each at the uncovered key pose that covers the most others of its
+        part, the parts taking turns (one part per task: a task whose demos have many
+        distinct key poses does not take the slots of the others) and each seeding at most
+        as many as one of its demos has key frames, using at most half the free templates
+        (later sessions keep the rest).
         Deterministic; returns the templates seeded."""
-        offsets, grips, owner = [], [], []
+        offsets, grips, owner, budget = [], [], [], {}
         for part, td in enumerate(parts):
             targets = td["action_chunk"].reshape(-1, td["action_chunk"].shape[-1]).float()
             layout = frame_layout(td["observation"], self.max_entry_dim)
-            objects = [i for i, key in enumerate(layout.keys) if key != TCP_FRAME]
-            if not objects:
+            if not [key for key in layout.keys if key != TCP_FRAME]:
                 continue
             k = td["action_chunk"].shape[-2]
             if self.anchors == "holding":  # a key pose sent holding something is the object's target
                 targets = self._held_targets(td["observation"], layout, targets.reshape(-1, k, targets.shape[-1]))
                 targets = targets.reshape(-1, targets.shape[-1])
-            frames = _frame_poses(td["observation"], layout)[:, objects, :3]  # [N, F, 3]
-            frames = frames.unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(objects), 3)
+            poses = _frame_poses(td["observation"], layout)  # [N, F, 7]
+            # the frame the loss's prior prefers: the nearest, the tcp FRAME_PRIOR_PENALTY
+            # metres farther, not the object in the fingers (``held_frames=False``)
+            cost = torch.zeros(poses.shape[:2])
+            if TCP_FRAME in layout.keys:
+                tcp_i = layout.keys.index(TCP_FRAME)
+                cost[:, tcp_i] = FRAME_PRIOR_PENALTY
+                qpos = td["observation"].get(QPOS) if QPOS in td["observation"].keys(include_nested=True) else None
+                held = self._held_reference(poses, layout, tcp_i, qpos)
+                if held is not None:
+                    cost = cost.masked_fill(held[:, 1 : 1 + len(layout.keys)], float("inf"))
+            frames = poses[..., :3].unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(layout.keys), 3)
+            cost = cost.unsqueeze(1).expand(-1, k, -1).reshape(-1, len(layout.keys))
             rel = targets[:, None, :3] - frames  # [N*K, F, 3]: offsets with the world's axes
-            nearest = rel.norm(dim=-1).argmin(-1)
+            nearest = (rel.norm(dim=-1) + cost).argmin(-1)
             offsets.append(torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1))
             grips.append(targets[:, 7])
             owner.append(torch.full((len(rel),), part))
+            budget[part] = keyframes_per_demo(td)
         if not offsets:
             return []
         offsets, grips, owner = torch.cat(offsets), torch.cat(grips), torch.cat(owner)
@@ -294,19 +320,30 @@ class KeyPoseHead(ChunkHead):
         if used:  # how far each key pose is from the templates it could use
             gap = errors(templates[used][None], self.proto_gripper[used][None] > 0,
                          offsets[:, None], opens[:, None]).min(-1).values
-        seeded, turn = [], 0
+        seeded, turn, count = [], 0, dict.fromkeys(budget, 0)
         for slot in free[: max(1, len(free) // 2)]:
-            open_parts = owner[gap > tolerance].unique().tolist()
+            # a task seeds at most one template per key frame of its demos: a task whose key
+            # poses vary beyond the tolerance (a grasp turning with the cube's yaw) would
+            # otherwise take a template for each variant and leave none for the others
+            open_parts = [p for p in owner[gap > tolerance].unique().tolist() if count[p] < budget[p]]
             if not open_parts:
                 break
             part = min((p for p in open_parts if p >= turn), default=open_parts[0])
             turn = part + 1
-            i = int(torch.where(owner == part, gap, -1.0).argmax())
+            # the uncovered key pose that covers the most others of its task (a phase's
+            # centre, not its outlier: the budget is one template per phase), on at most
+            # COVER_SAMPLES of them, evenly spaced
+            cand = ((owner == part) & (gap > tolerance)).nonzero().flatten()
+            cand = cand[:: max(1, math.ceil(len(cand) / COVER_SAMPLES))]
+            covers = errors(offsets[cand][:, None], opens[cand][:, None], offsets[cand][None], opens[cand][None])
+            i = int(cand[(covers <= tolerance).sum(-1).argmax()])
             self.proto_pos[slot] = offsets[i, :3]
             self.proto_rot[slot] = matrix_to_rotation_6d(quat_to_matrix(standardize(offsets[i, 3:])))
             self.proto_gripper[slot] = 2.0 if grips[i] > 0 else -2.0
+            self.proto_closed[slot] = grips[i] if grips[i] <= 0 else -1.0
             self.template_used[slot] = True
             seeded.append(slot)
+            count[part] += 1
             gap = torch.minimum(gap, errors(offsets[i][None], opens[i], offsets, opens))
         return seeded
 
@@ -331,6 +368,26 @@ class KeyPoseHead(ChunkHead):
         out = targets.clone()
         out[..., :7] = torch.where(held[:, None, None], moved, targets[..., :7])
         return out
+
+    def _held_reference(self, frames: torch.Tensor, layout: FrameLayout, tcp_i: int | None,
+                        qpos: torch.Tensor | None) -> torch.Tensor | None:
+        """``[*B, F1]``: the reference frames (among world, frames, aligned) of the object in
+        the fingers (:func:`~topic_rl.poses.nearest_held`), its own pose and its position with
+        the world's axes; ``None`` where nothing can be held or ``held_frames`` allows them."""
+        if self.held_frames or qpos is None or tcp_i is None:
+            return None
+        full = [i for i, f in enumerate(layout.full_pose) if f]
+        objects = [i for i in full if i != tcp_i]
+        if not objects:
+            return None
+        held, which = nearest_held(frames[..., objects, :3], frames[..., tcp_i, :3], qpos)  # [*B]
+        count = 1 + len(layout.keys) + len(full)
+        own = 1 + torch.tensor(objects)[which]
+        aligned = 1 + len(layout.keys) + torch.tensor([full.index(i) for i in objects])[which]
+        mask = torch.zeros(*held.shape, count, dtype=torch.bool)
+        mask.scatter_(-1, own.unsqueeze(-1), True)
+        mask.scatter_(-1, aligned.unsqueeze(-1), True)
+        return mask & held.unsqueeze(-1)
 
     def distribution(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                      names: torch.Tensor | None = None) -> dict:
@@ -361,10 +418,15 @@ class KeyPoseHead(ChunkHead):
         keys = torch.cat([self.world_key.expand(*batch, 1, c), frame_keys,
                           frame_keys[..., full, :] + self.aligned_key], -2)
         query = self.frame_query(h).reshape(*batch, k, c)
-        frame_logp = torch.log_softmax(query @ keys.transpose(-1, -2) / math.sqrt(c), -1)  # [*B, K, F1]
+        frame_logits = query @ keys.transpose(-1, -2) / math.sqrt(c)  # [*B, K, F1]
+        tcp_i = layout.keys.index(TCP_FRAME) if TCP_FRAME in layout.keys else None
+        qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
+        held_ref = self._held_reference(frames, layout, tcp_i, qpos)
+        if held_ref is not None:  # the object in the hand moves with the tcp: no frame to aim by
+            frame_logits = frame_logits.masked_fill(held_ref.unsqueeze(-2), -1e9)
+        frame_logp = torch.log_softmax(frame_logits, -1)  # [*B, K, F1]
 
         # anchors: the tcp itself, then (optionally) every full-pose object frame
-        tcp_i = layout.keys.index(TCP_FRAME) if TCP_FRAME in layout.keys else None
         obj = [i for i, (key, full) in enumerate(zip(layout.keys, layout.full_pose))
                if full and i != tcp_i] if self.anchors and tcp_i is not None else []
         tcp = frames[..., tcp_i, :] if tcp_i is not None else world[..., 0, :]
@@ -377,7 +439,6 @@ class KeyPoseHead(ChunkHead):
         a_keys = torch.cat(a_keys, -2)
         a_query = self.anchor_query(h).reshape(*batch, k, c)
         a_logits = a_query @ a_keys.transpose(-1, -2) / math.sqrt(c)  # [*B, K, A]
-        qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
         tcp_allowed = a_logits.new_ones(batch, dtype=torch.bool)
         if obj and self.anchors in ANCHORS:
             # an object can be moved by moving the tcp only while the fingers hold it: a
@@ -414,7 +475,8 @@ class KeyPoseHead(ChunkHead):
                 "rotating_frames": [1 + i for i in full]}
 
     def predict(self, dist: dict) -> torch.Tensor:
-        """The most likely (anchor, frame, offset) candidate, and the gripper at +-1:
+        """The most likely (anchor, frame, offset) candidate, and the gripper (open: +1;
+        closed: the template's demo command, ``proto_closed``):
         ``[*B, K, 8]``; the first key pose passes over candidates that would not move
         (``min_move``) while another one remains."""
         cand = joint_candidates(dist)  # [*B, K, N, 7]
@@ -432,8 +494,8 @@ class KeyPoseHead(ChunkHead):
             joint = torch.cat([first, joint[..., 1:, :]], -2)
         best = joint.argmax(-1)  # [*B, K]
         pose = cand.gather(-2, best[..., None, None].expand(*best.shape, 1, 7)).squeeze(-2)
-        logit = logit[best % logit.shape[-1]]  # the chosen candidate's template (offsets vary fastest)
-        grip = torch.where(logit > 0, 1.0, -1.0).unsqueeze(-1)
+        template = best % logit.shape[-1]  # the chosen candidate's template (offsets vary fastest)
+        grip = torch.where(logit[template] > 0, 1.0, self.proto_closed[template]).unsqueeze(-1)
         return torch.cat([pose, grip.to(pose.dtype)], -1)
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
@@ -454,6 +516,16 @@ def joint_candidates(dist: dict) -> torch.Tensor:
     return cand.expand(*shape, 7).flatten(-4, -2)
 
 
+def keyframes_per_demo(samples: TensorDictBase) -> int | float:
+    """The most key frames one demo of ``samples`` has (``episode`` and ``keyframe``, the
+    next key frame's index, per sample); ``inf`` where the samples do not say."""
+    keys = samples.keys()
+    if "episode" not in keys or "keyframe" not in keys or not samples.numel():
+        return math.inf
+    pairs = torch.unique(torch.stack([samples["episode"].reshape(-1), samples["keyframe"].reshape(-1)], -1), dim=0)
+    return int(torch.unique(pairs[:, 0], return_counts=True)[1].max())
+
+
 def pose_distance(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Position distance (metres) and rotation angle (radians) between poses ``[..., 7]``."""
     dot = (standardize(a[..., 3:]) * standardize(b[..., 3:])).sum(-1).abs().clamp(max=1.0)
@@ -470,7 +542,7 @@ def keypose_errors(candidates: torch.Tensor, target: torch.Tensor, rot_weight: f
     return dpos + rot_weight * drot
 
 
-__all__ = ["KEYPOSE_TEMPLATE_PARAMS", "KeyPoseHead", "frame_layout", "held_objects", "is_frame_entry",
+__all__ = ["FRAME_PRIOR_PENALTY", "KEYPOSE_TEMPLATE_PARAMS", "KeyPoseHead", "frame_layout", "held_objects", "is_frame_entry",
            "is_point_set", "point_code",
            "joint_candidates", "joint_logp",
-           "keypose_errors", "pose_distance"]
+           "keypose_errors", "keyframes_per_demo", "pose_distance"]

@@ -64,6 +64,7 @@ def make_policy(
     keypose_anchors: bool | str = "held",
     keypose_min_move: tuple[float, float] | None = (0.005, 0.05),
     keypose_templates: str = "seeded",
+    keypose_held_frames: bool = False,
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -84,9 +85,9 @@ def make_policy(
     ``action_chunk`` is then the next ``horizon`` key poses ``[*B, K, 8]`` (tcp world pose and
     gripper, executed by :class:`~topic_rl.envs.keypose_env.KeyPoseEnv`), each relative to a
     frame of the observation (``keypose_prototypes`` learned offset templates,
-    ``keypose_anchors``: may move a held object's frame, ``keypose_min_move`` and
-    ``keypose_templates``: the head's ``anchors``, ``min_move`` and ``templates``, their
-    defaults the recipes'); ``head`` and the diffusion settings are then unused.
+    ``keypose_anchors``: may move a held object's frame, ``keypose_min_move``,
+    ``keypose_templates`` and ``keypose_held_frames``: the head's ``anchors``, ``min_move``,
+    ``templates`` and ``held_frames``, their defaults the recipes' but the last); ``head`` and the diffusion settings are then unused.
     ``"dense"`` (the baseline) predicts ``horizon`` control actions."""
     if action not in ACTION_SPACES:
         raise ValueError(f"policy action must be one of {ACTION_SPACES}, got {action!r}")
@@ -122,18 +123,19 @@ def make_policy(
         # the head last: the modules before it draw their initial weights as they always did
         _head_module(action, head, width, horizon, action_dim, diffusion_steps,
                      diffusion_sample_steps, max_entry_dim, keypose_prototypes, keypose_anchors,
-                     keypose_min_move, keypose_templates),
+                     keypose_min_move, keypose_templates, keypose_held_frames),
     )
 
 
 def _head_module(action: str, head: str, width: int, horizon: int, action_dim: int,
                  diffusion_steps: int, diffusion_sample_steps: int, max_entry_dim: int,
                  prototypes: int, anchors: bool | str, min_move: tuple[float, float] | None,
-                 templates: str) -> TensorDictModule:
+                 templates: str, held_frames: bool = False) -> TensorDictModule:
     features = [("features", "x"), ("features", "mask")]
     if action == "keypose":
         return TensorDictModule(KeyPoseHead(width, horizon, max_entry_dim, prototypes, anchors=anchors,
-                                            min_move=min_move, templates=templates),
+                                            min_move=min_move, templates=templates,
+                                            held_frames=held_frames),
                                 in_keys=features + ["observation", ("obs_tokens", "names")],
                                 out_keys=[ACTION_KEY])
     return TensorDictModule(_make_head(head, width, horizon, action_dim, diffusion_steps,
@@ -236,7 +238,7 @@ def template_state(policy: TensorDictSequential) -> TensorDict:
     besides its weights where later sessions seed more templates (empty for other heads)."""
     prefix = f"module.{len(policy.module) - 1}.module."
     named = {**dict(policy.named_parameters()), **dict(policy.named_buffers())}
-    keep = {prefix + n for n in (*KEYPOSE_TEMPLATE_PARAMS, "template_used")}
+    keep = {prefix + n for n in (*KEYPOSE_TEMPLATE_PARAMS, "template_used", "proto_closed")}
     return TensorDict({n: v.detach().clone() for n, v in named.items() if n in keep}, []).unflatten_keys(".")
 
 

@@ -43,6 +43,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.objectives import LossModule
 
 from topic_rl.modules.keypose_head import (
+    FRAME_PRIOR_PENALTY,
     KeyPoseHead,
     is_frame_entry,
     is_point_set,
@@ -60,7 +61,7 @@ class KeyPoseLoss(LossModule):
     ``loss_bc`` (the sum of the terms, what the trainer minimises) and each term."""
 
     def __init__(self, policy: TensorDictSequential, *, tau: float = 1.0, rot_weight: float = 1.0,
-                 near_weight: float = 0.05, world_penalty: float = 0.2, rotating_penalty: float = 0.01,
+                 near_weight: float = 0.05, world_penalty: float = FRAME_PRIOR_PENALTY, rotating_penalty: float = 0.01,
                  anchor_weight: float = 0.5, gripper_weight: float = 1.0, translate: float = 0.1,
                  object_shift: float = 0.0):
         super().__init__()

@@ -287,8 +287,10 @@ class KeyPoseHead(ChunkHead):
                 targets = self._held_targets(td["observation"], layout, targets.reshape(-1, k, targets.shape[-1]))
                 targets = targets.reshape(-1, targets.shape[-1])
             poses = _frame_poses(td["observation"], layout)  # [N, F, 7]
-            # the frame the loss's prior prefers: the nearest, the tcp FRAME_PRIOR_PENALTY
-            # metres farther, not the object in the fingers (``held_frames=False``)
+            # the nearest frame, the tcp FRAME_PRIOR_PENALTY metres farther (as in the loss's
+            # prior); with ``held_frames=False`` the object in the fingers is none, and while
+            # one is held the tcp, which it moves with, is as near as it is (StackCube's lift
+            # is the tcp's, not an offset from the other cube that varies with the layout)
             cost = torch.zeros(poses.shape[:2])
             if TCP_FRAME in layout.keys:
                 tcp_i = layout.keys.index(TCP_FRAME)
@@ -296,7 +298,9 @@ class KeyPoseHead(ChunkHead):
                 qpos = td["observation"].get(QPOS) if QPOS in td["observation"].keys(include_nested=True) else None
                 held = self._held_reference(poses, layout, tcp_i, qpos)
                 if held is not None:
-                    cost = cost.masked_fill(held[:, 1 : 1 + len(layout.keys)], float("inf"))
+                    held = held[:, 1 : 1 + len(layout.keys)]
+                    cost[:, tcp_i] = torch.where(held.any(-1), 0.0, FRAME_PRIOR_PENALTY)
+                    cost = cost.masked_fill(held, float("inf"))
             frames = poses[..., :3].unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(layout.keys), 3)
             cost = cost.unsqueeze(1).expand(-1, k, -1).reshape(-1, len(layout.keys))
             rel = targets[:, None, :3] - frames  # [N*K, F, 3]: offsets with the world's axes

@@ -291,7 +291,7 @@ class KeyPoseHead(ChunkHead):
             # prior); with ``held_frames=False`` the object in the fingers is none, and while
             # one is held the tcp, which it moves with, is as near as it is (StackCube's lift
             # is the tcp's, not an offset from the other cube that varies with the layout)
-            cost = torch.zeros(poses.shape[:2])
+            cost = poses.new_zeros(poses.shape[:2])
             if TCP_FRAME in layout.keys:
                 tcp_i = layout.keys.index(TCP_FRAME)
                 cost[:, tcp_i] = FRAME_PRIOR_PENALTY
@@ -386,9 +386,10 @@ class KeyPoseHead(ChunkHead):
             return None
         held, which = nearest_held(frames[..., objects, :3], frames[..., tcp_i, :3], qpos)  # [*B]
         count = 1 + len(layout.keys) + len(full)
-        own = 1 + torch.tensor(objects)[which]
-        aligned = 1 + len(layout.keys) + torch.tensor([full.index(i) for i in objects])[which]
-        mask = torch.zeros(*held.shape, count, dtype=torch.bool)
+        device = frames.device  # the policy's (a GPU's where it runs on one)
+        own = 1 + torch.tensor(objects, device=device)[which]
+        aligned = 1 + len(layout.keys) + torch.tensor([full.index(i) for i in objects], device=device)[which]
+        mask = torch.zeros(*held.shape, count, dtype=torch.bool, device=device)
         mask.scatter_(-1, own.unsqueeze(-1), True)
         mask.scatter_(-1, aligned.unsqueeze(-1), True)
         return mask & held.unsqueeze(-1)

@@ -173,7 +173,8 @@ def test_shot_seed_diagnostic_rolls_out_each_new_task_from_its_own_shots(tiny_su
     assert _run("finetune", tiny_suite, demo_cache, encoder, tmp_path, shot_seed_episodes=1)["shot_seed_success"] == rates
 
 
-@pytest.mark.parametrize("base_prompts", [False, True])
+# the base_prompts variant (TSP's own stage 1, an option) runs with -m slow, for the default suite's time
+@pytest.mark.parametrize("base_prompts", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_stage_two_is_the_same_whether_the_shared_base_was_trained_or_loaded(tiny_suite, demo_cache, encoder,
                                                                              tmp_path, base_prompts):
     # the first run trains the shared base (drawing many batches), the second loads it
@@ -217,8 +218,9 @@ def test_checkpoints_and_the_base_evaluation_match_by_suite_content_not_path(tin
     assert not fingerprints_match({**legacy, "suite": str(copy.with_name("other.yaml"))}, current, tiny_suite_path)
 
 
-# packnet's own state round trip is in tests/continual/test_packnet.py; its run-level resume is slow
-@pytest.mark.parametrize("method, options", [("lora", {"rank": 4}),
+# each method's own state round trip is in tests/continual/test_lora.py and test_packnet.py;
+# their run-level resume (three FSAIL runs each, about 2 min) runs with -m slow
+@pytest.mark.parametrize("method, options", [pytest.param("lora", {"rank": 4}, marks=pytest.mark.slow),
                                              pytest.param("packnet", {"retrain_steps": 5}, marks=pytest.mark.slow)])
 def test_adapter_methods_resume_after_kill_between_sessions_with_identical_matrix(method, options, tiny_suite,
                                                                                   demo_cache, encoder, tmp_path):

@@ -87,12 +87,12 @@ def test_seeded_templates_only_leave_unseeded_ones_no_probability():
         KeyPoseHead(width=32, templates="some")
 
 
-def _keypose_policy(suite, encoder, obs):
+def _keypose_policy(suite, encoder, obs, **kwargs):
     torch.manual_seed(0)
     entries = [("agent", "qpos"), ("extra", "tcp_pose"), ("extra", "obj_pose"), ("extra", "goal_pos"),
                ("extra", "tcp_to_obj_pos")]
     policy = make_policy(suite.instructions, encoder, entries,
-                         action_dim=7, horizon=1, width=32, depth=1, action="keypose")
+                         action_dim=7, horizon=1, width=32, depth=1, action="keypose", **kwargs)
     return policy
 
 
@@ -203,8 +203,9 @@ def test_min_move_passes_over_a_candidate_that_would_not_move():
     assert torch.allclose(moved[0, 0, :7], other[0]) and moved[0, 0, 7] == 1.0
 
 
-def test_keypose_policy_uses_its_own_loss(tiny_suite, encoder):
-    policy = _keypose_policy(tiny_suite, encoder, _obs())
+@pytest.mark.parametrize("toward", [False, True])
+def test_keypose_policy_uses_its_own_loss(tiny_suite, encoder, toward):
+    policy = _keypose_policy(tiny_suite, encoder, _obs(), keypose_toward_frames=toward)
     loss = make_bc_loss(policy)
     assert isinstance(loss, KeyPoseLoss)
     td = TensorDict({"observation": _obs(), "instruction": torch.zeros(2, dtype=torch.long),
@@ -447,3 +448,63 @@ def test_the_object_in_the_fingers_is_no_reference_frame():
     head.fit_targets([TensorDict({"observation": obs[:1], "action_chunk": target.expand(1, 1, 8)}, [1])])
     slot = int(head.template_used.nonzero()[0])
     assert torch.allclose(head.proto_pos[slot], torch.tensor([0.0, 0.0, -0.1]), atol=1e-6)  # from the tcp, not the peg
+
+
+def test_an_entry_at_the_held_objects_position_is_that_object():
+    """ManiSkill's PokeCube-v1 reports the peg's position as ``goal_pos``: while the peg is
+    held that entry moves with the tcp too, so it is no reference frame either."""
+    obs = _obs(batch=2)
+    obs["extra", "obj_pose"][:, :3] = obs["extra", "tcp_pose"][:, :3] - torch.tensor([0.0, 0.0, 0.08])
+    obs["extra", "goal_pos"][:] = obs["extra", "obj_pose"][:, :3]
+    obs["agent", "qpos"][:, -2:] = torch.tensor([[0.02, 0.02], [0.04, 0.04]])  # holding; open
+    layout = frame_layout(obs, 32)
+    features = torch.randn(2, 3 + layout.num_tokens, 32)
+    mask = torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool)
+    p = KeyPoseHead(width=32).distribution(features, mask, obs)["frame_logp"].exp()[:, 0]
+    assert (p[0, [1, 2, 4]] == 0).all() and (p[0, [3, 5]] > 0).all()  # goal_pos and obj out, the tcp in
+    assert (p[1, 1:] > 0).all()  # let go: every frame again
+
+
+def _ball_and_goal(goal_xy):
+    n = len(goal_xy)
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    return TensorDict({"agent": {"qpos": torch.full((n, 9), 0.04)},  # open: nothing held
+                       "extra": {"tcp_pose": torch.cat([torch.tensor([0.0, 0.3, 0.2]), down]).expand(n, 7).clone(),
+                                 "ball_pose": torch.tensor([0.0, 0.5, 0.035, 1, 0, 0, 0]).expand(n, 7).clone(),
+                                 "goal_pos": torch.cat([goal_xy, torch.full((n, 1), 0.001)], -1)}}, [n])
+
+
+def test_a_toward_frame_turns_a_strike_with_the_goals_direction():
+    """With ``toward_frames`` a key pose seeded behind the ball, on the line from the goal,
+    stays on that line when the goal lies elsewhere: the template is the toward frame's."""
+    goals = torch.tensor([[0.0, -1.0], [0.6, -0.8]])  # straight down the table; off to one side
+    obs = _ball_and_goal(goals)
+    ball = obs["extra", "ball_pose"][:, :3]
+    line = torch.nn.functional.normalize(obs["extra", "goal_pos"][:, :2] - ball[:, :2], dim=-1)
+    behind = torch.cat([ball[:, :2] - 0.08 * line, ball[:, 2:]], -1)  # 8 cm behind the ball
+    yaw = torch.atan2(line[:, 1], line[:, 0])  # the fingers turned to face the goal, pointing down
+    facing = torch.stack([torch.cos(yaw / 2), torch.zeros(2), torch.zeros(2), torch.sin(yaw / 2)], -1)
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0]).expand(2, 4)
+    rot = pose_mul(torch.cat([torch.zeros(2, 3), facing], -1), torch.cat([torch.zeros(2, 3), down], -1))[:, 3:]
+    head = KeyPoseHead(width=32, prototypes=8, anchors=False, toward_frames=True)
+    targets = torch.cat([behind, rot, torch.ones(2, 1)], -1)
+    head.fit_targets([TensorDict({"observation": obs, "action_chunk": targets[:, None]}, [2])])
+    assert head.template_used.sum() == 1  # one template covers both: the toward frame's
+    assert torch.allclose(head.proto_pos[head.template_used][0], torch.tensor([-0.08, 0.0, 0.0]), atol=1e-5)
+    layout = frame_layout(obs, 32)
+    features = torch.randn(2, 3 + layout.num_tokens, 32)
+    dist = head.distribution(features, torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool), obs)
+    # frames: world, ball, goal, tcp, ball and tcp axis twins, then ball -> goal, goal -> ball
+    assert dist["frames"].shape[-2] == 8 and 6 in dist["rotating_frames"]
+    slot = int(head.template_used.nonzero()[0])
+    cand = dist["candidates"][:, 0, 0, 6, slot, :3]
+    assert torch.allclose(cand, behind, atol=1e-5)
+    # a held ball faces nothing and is faced by nothing
+    obs["agent", "qpos"][:, -2:] = 0.02
+    obs["extra", "ball_pose"][:, :3] = obs["extra", "tcp_pose"][:, :3] - torch.tensor([0.0, 0.0, 0.03])
+    p = head.distribution(features, torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool), obs)["frame_logp"].exp()
+    assert (p[..., [1, 4, 6, 7]] == 0).all() and (p[..., [2, 3, 5]] > 0).all()
+    # without toward frames the same two key poses need a template each
+    plain = KeyPoseHead(width=32, prototypes=8, anchors=False)
+    plain.fit_targets([TensorDict({"observation": obs, "action_chunk": targets[:, None]}, [2])])
+    assert plain.template_used.sum() == 2

@@ -71,6 +71,7 @@ TCP_FRAME = ("extra", "tcp_pose")
 COVER_SAMPLES = 1024  # key poses a template's seeding compares, per task and template
 FRAME_PRIOR_PENALTY = 0.2  # m: the world's and the tcp's extra distance in the nearest-frame prior
 KEYPOSE_DIM = 8
+SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float error) is that object
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
 QPOS = ("agent", "qpos")
 TEMPLATES = ("all", "seeded")
@@ -177,6 +178,34 @@ def _frame_poses(observation: TensorDictBase, layout: FrameLayout) -> torch.Tens
     return torch.stack(poses, -2)
 
 
+def toward_pairs(layout: FrameLayout) -> list[tuple[int, int]]:
+    """``(i, j)`` for every ordered pair of object or goal frames of ``layout`` (not the tcp,
+    not a point of a point set): the toward frames' origins and what each faces."""
+    objects = [i for i, (key, j) in enumerate(zip(layout.keys, layout.point)) if key != TCP_FRAME and j < 0]
+    return [(i, j) for i in objects for j in objects if i != j]
+
+
+def toward_poses(poses: torch.Tensor, pairs: list[tuple[int, int]]) -> torch.Tensor:
+    """``[*B, T, 7]``: for each pair ``(i, j)`` of frames ``poses [*B, F, 7]``, ``i``'s position
+    turned about the world's vertical to face ``j`` (its x axis along ``j - i`` in the table's
+    plane; the world's axes where ``j`` lies straight above or below ``i``).
+
+    Example:
+        >>> poses = torch.tensor([[0.0, 0, 0, 1, 0, 0, 0], [0.0, 1, 0, 1, 0, 0, 0]])
+        >>> toward_poses(poses, [(0, 1)])[0, 3:].tolist()  # a quarter turn: x toward +y
+        [0.7071067690849304, 0.0, 0.0, 0.7071067690849304]
+    """
+    if not pairs:
+        return poses.new_zeros(*poses.shape[:-2], 0, 7)
+    i = torch.tensor([a for a, _ in pairs], device=poses.device)
+    j = torch.tensor([b for _, b in pairs], device=poses.device)
+    d = poses[..., j, :2] - poses[..., i, :2]
+    yaw = torch.atan2(d[..., 1], d[..., 0])  # atan2(0, 0) = 0: the world's axes
+    zero = torch.zeros_like(yaw)
+    quat = torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], -1)
+    return torch.cat([poses[..., i, :3], quat], -1)
+
+
 class KeyPoseHead(ChunkHead):
     """Next ``horizon`` key poses ``[*B, K, 8]`` (position, quaternion wxyz, gripper) from the
     MVTE's features and the observation's frames (see module docstring).
@@ -205,18 +234,23 @@ class KeyPoseHead(ChunkHead):
             aimed by it repeats how the object hung in the demo (a peg that pivots in the
             hand swings differently under the executor than under the planner) rather than
             where the tcp should go. The held object may still be the anchor.
+        toward_frames: ``True`` adds, for every ordered pair of object or goal entries
+            ``(i, j)``, a frame at ``i`` turned about the vertical to face ``j`` (RollBall's
+            strike runs from the ball toward the goal, whatever the world's axes). Its key is
+            parameter-free (``i``'s key plus ``j``'s, half-turned), so a policy trained
+            without these frames loads and can learn to choose them in a later session.
     """
 
     def __init__(self, width: int, horizon: int = 1, max_entry_dim: int = 32, prototypes: int = 64,
                  hidden: int = 256, anchors: bool | str = "held",
                  min_move: tuple[float, float] | None = (0.005, 0.05), templates: str = "seeded",
-                 held_frames: bool = False):
+                 held_frames: bool = False, toward_frames: bool = False):
         super().__init__(width, horizon, KEYPOSE_DIM)
         if not (isinstance(anchors, bool) or anchors in ANCHORS):
             raise ValueError(f"anchors must be one of (True, False, {', '.join(map(repr, ANCHORS))}), got {anchors!r}")
         if templates not in TEMPLATES:
             raise ValueError(f"templates must be one of {TEMPLATES}, got {templates!r}")
-        self.templates, self.held_frames = templates, held_frames
+        self.templates, self.held_frames, self.toward_frames = templates, held_frames, toward_frames
         self.max_entry_dim, self.prototypes, self.anchors = max_entry_dim, prototypes, anchors
         self.min_move = min_move
         k = horizon
@@ -276,7 +310,7 @@ class KeyPoseHead(ChunkHead):
         as many as one of its demos has key frames, using at most half the free templates
         (later sessions keep the rest).
         Deterministic; returns the templates seeded."""
-        offsets, grips, owner, budget = [], [], [], {}
+        offsets, masks, grips, owner, budget = [], [], [], [], {}
         for part, td in enumerate(parts):
             targets = td["action_chunk"].reshape(-1, td["action_chunk"].shape[-1]).float()
             layout = frame_layout(td["observation"], self.max_entry_dim)
@@ -305,13 +339,24 @@ class KeyPoseHead(ChunkHead):
             cost = cost.unsqueeze(1).expand(-1, k, -1).reshape(-1, len(layout.keys))
             rel = targets[:, None, :3] - frames  # [N*K, F, 3]: offsets with the world's axes
             nearest = (rel.norm(dim=-1) + cost).argmin(-1)
-            offsets.append(torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1))
+            seeds = torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1)[:, None]
+            valid = torch.ones(seeds.shape[:2], dtype=torch.bool)
+            if self.toward_frames:
+                more, ok = self._toward_seeds(poses, layout, nearest, cost, targets[:, :7], k)
+                seeds, valid = torch.cat([seeds, more], 1), torch.cat([valid, ok], 1)
+            offsets.append(seeds)
+            masks.append(valid)
             grips.append(targets[:, 7])
             owner.append(torch.full((len(rel),), part))
             budget[part] = keyframes_per_demo(td)
         if not offsets:
             return []
-        offsets, grips, owner = torch.cat(offsets), torch.cat(grips), torch.cat(owner)
+        # each key pose's seeds: its offset from its nearest frame with the world's axes, then
+        # (toward_frames) from each toward frame there; a template covers it through any
+        width = max(o.shape[1] for o in offsets)
+        masks = torch.cat([torch.cat([m, m.new_zeros(len(m), width - m.shape[1])], 1) for m in masks])  # [M, V]
+        offsets = torch.cat([torch.cat([o, o[:, :1].expand(-1, width - o.shape[1], -1)], 1) for o in offsets])
+        grips, owner = torch.cat(grips), torch.cat(owner)
         templates = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
         used = self.template_used.nonzero().flatten().tolist()
         free = (~self.template_used).nonzero().flatten().tolist()
@@ -320,10 +365,14 @@ class KeyPoseHead(ChunkHead):
         def errors(poses, opening, to, to_opening):  # a template with the other gripper does not cover
             return keypose_errors(poses, to) + 1e3 * (opening != to_opening)
 
+        def fit(poses, opening, idx):  # [T, len(idx)]: each template's error on key poses idx, best seed
+            err = errors(poses[:, None, None], opening[:, None, None], offsets[idx][None], opens[idx][None, :, None])
+            return err.masked_fill(~masks[idx][None], float("inf")).min(-1).values
+
+        everything = torch.arange(len(offsets))
         gap = torch.full((len(offsets),), float("inf"))
         if used:  # how far each key pose is from the templates it could use
-            gap = errors(templates[used][None], self.proto_gripper[used][None] > 0,
-                         offsets[:, None], opens[:, None]).min(-1).values
+            gap = fit(templates[used], self.proto_gripper[used] > 0, everything).min(0).values
         seeded, turn, count = [], 0, dict.fromkeys(budget, 0)
         for slot in free[: max(1, len(free) // 2)]:
             # a task seeds at most one template per key frame of its demos: a task whose key
@@ -338,18 +387,42 @@ class KeyPoseHead(ChunkHead):
             # centre, not its outlier: the budget is one template per phase), on at most
             # COVER_SAMPLES of them, evenly spaced
             cand = ((owner == part) & (gap > tolerance)).nonzero().flatten()
-            cand = cand[:: max(1, math.ceil(len(cand) / COVER_SAMPLES))]
-            covers = errors(offsets[cand][:, None], opens[cand][:, None], offsets[cand][None], opens[cand][None])
-            i = int(cand[(covers <= tolerance).sum(-1).argmax()])
-            self.proto_pos[slot] = offsets[i, :3]
-            self.proto_rot[slot] = matrix_to_rotation_6d(quat_to_matrix(standardize(offsets[i, 3:])))
+            cand = cand[:: max(1, math.ceil(len(cand) * width / COVER_SAMPLES))]
+            seeds = offsets[cand].reshape(-1, 7)  # [C * V, 7]: every seed of every candidate
+            covers = (fit(seeds, opens[cand].repeat_interleave(width), cand) <= tolerance).sum(-1)
+            best = int(covers.masked_fill(~masks[cand].reshape(-1), -1).argmax())
+            i, seed = int(cand[best // width]), offsets[cand[best // width], best % width]
+            self.proto_pos[slot] = seed[:3]
+            self.proto_rot[slot] = matrix_to_rotation_6d(quat_to_matrix(standardize(seed[3:])))
             self.proto_gripper[slot] = 2.0 if grips[i] > 0 else -2.0
             self.proto_closed[slot] = grips[i] if grips[i] <= 0 else -1.0
             self.template_used[slot] = True
             seeded.append(slot)
             count[part] += 1
-            gap = torch.minimum(gap, errors(offsets[i][None], opens[i], offsets, opens))
+            gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything)[0])
         return seeded
+
+    def _toward_seeds(self, poses: torch.Tensor, layout: FrameLayout, nearest: torch.Tensor,
+                      cost: torch.Tensor, targets: torch.Tensor, k: int
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each key pose ``targets [N*K, 7]`` as an offset in every toward frame at its nearest
+        frame (``nearest [N*K]``; ``poses [N, F, 7]``): ``[N*K, V, 7]`` and which are frames at
+        all ``[N*K, V]`` (not where the nearest frame is the tcp, or the faced one is held:
+        ``cost`` inf)."""
+        pairs = toward_pairs(layout)
+        origins = sorted({a for a, _ in pairs})
+        per = len(pairs) // max(1, len(origins))  # every origin faces each other object once
+        if not pairs:
+            return targets.new_zeros(len(targets), 0, 7), torch.zeros(len(targets), 0, dtype=torch.bool)
+        frames = toward_poses(poses, pairs).unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(pairs), 7)
+        block = torch.full((len(layout.keys),), -1, dtype=torch.long)
+        block[origins] = torch.arange(len(origins))
+        which = block[nearest].clamp_min(0)[:, None] * per + torch.arange(per)  # [N*K, V]
+        rows = torch.arange(len(targets))[:, None]
+        local = pose_mul(pose_inv(frames[rows, which]), targets[:, None].expand(-1, per, -1))
+        faced = torch.tensor([b for _, b in pairs])[which]
+        ok = (block[nearest] >= 0)[:, None] & torch.isfinite(cost[rows, faced])
+        return local, ok
 
     @staticmethod
     def _held_targets(observation: TensorDictBase, layout: FrameLayout, targets: torch.Tensor) -> torch.Tensor:
@@ -374,10 +447,13 @@ class KeyPoseHead(ChunkHead):
         return out
 
     def _held_reference(self, frames: torch.Tensor, layout: FrameLayout, tcp_i: int | None,
-                        qpos: torch.Tensor | None) -> torch.Tensor | None:
-        """``[*B, F1]``: the reference frames (among world, frames, aligned) of the object in
-        the fingers (:func:`~topic_rl.poses.nearest_held`), its own pose and its position with
-        the world's axes; ``None`` where nothing can be held or ``held_frames`` allows them."""
+                        qpos: torch.Tensor | None, pairs: list[tuple[int, int]] = ()
+                        ) -> torch.Tensor | None:
+        """``[*B, F1]``: the reference frames (among world, frames, aligned, then the toward
+        frames of ``pairs``) of the object in the fingers
+        (:func:`~topic_rl.poses.nearest_held`): its own pose, its position with the world's
+        axes and every toward frame from or to it; ``None`` where nothing can be held or
+        ``held_frames`` allows them."""
         if self.held_frames or qpos is None or tcp_i is None:
             return None
         full = [i for i, f in enumerate(layout.full_pose) if f]
@@ -385,13 +461,19 @@ class KeyPoseHead(ChunkHead):
         if not objects:
             return None
         held, which = nearest_held(frames[..., objects, :3], frames[..., tcp_i, :3], qpos)  # [*B]
-        count = 1 + len(layout.keys) + len(full)
         device = frames.device  # the policy's (a GPU's where it runs on one)
-        own = 1 + torch.tensor(objects, device=device)[which]
-        aligned = 1 + len(layout.keys) + torch.tensor([full.index(i) for i in objects], device=device)[which]
-        mask = torch.zeros(*held.shape, count, dtype=torch.bool, device=device)
-        mask.scatter_(-1, own.unsqueeze(-1), True)
-        mask.scatter_(-1, aligned.unsqueeze(-1), True)
+        held_pos = frames[..., objects, :3].gather(
+            -2, which[..., None, None].expand(*which.shape, 1, 3))  # [*B, 1, 3]
+        # every entry at the held object's position is that object under another name
+        # (ManiSkill's PokeCube-v1 reports the peg's position as ``goal_pos``): the tcp aside
+        same = (frames[..., :3] - held_pos).norm(dim=-1) < SAME_BODY_RADIUS  # [*B, F]
+        if tcp_i is not None:
+            same[..., tcp_i] = False
+        same.scatter_(-1, torch.tensor(objects, device=device)[which].unsqueeze(-1), True)
+        aligned = same[..., full]
+        mask = torch.cat([torch.zeros_like(same[..., :1]), same, aligned], -1)
+        if pairs:
+            mask = torch.cat([mask, same[..., [a for a, _ in pairs]] | same[..., [b for _, b in pairs]]], -1)
         return mask & held.unsqueeze(-1)
 
     def distribution(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
@@ -422,11 +504,16 @@ class KeyPoseHead(ChunkHead):
             frame_keys = frame_keys + point_codes(tuple(layout.point), c).to(frame_keys)
         keys = torch.cat([self.world_key.expand(*batch, 1, c), frame_keys,
                           frame_keys[..., full, :] + self.aligned_key], -2)
+        pairs = toward_pairs(layout) if self.toward_frames else []
+        if pairs:  # frames facing another object or goal, keyed by both entries
+            ref = torch.cat([ref, toward_poses(frames, pairs)], -2)
+            keys = torch.cat([keys, frame_keys[..., [a for a, _ in pairs], :]
+                              + frame_keys[..., [b for _, b in pairs], :].roll(c // 2, -1)], -2)
         query = self.frame_query(h).reshape(*batch, k, c)
         frame_logits = query @ keys.transpose(-1, -2) / math.sqrt(c)  # [*B, K, F1]
         tcp_i = layout.keys.index(TCP_FRAME) if TCP_FRAME in layout.keys else None
         qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
-        held_ref = self._held_reference(frames, layout, tcp_i, qpos)
+        held_ref = self._held_reference(frames, layout, tcp_i, qpos, pairs)
         if held_ref is not None:  # the object in the hand moves with the tcp: no frame to aim by
             frame_logits = frame_logits.masked_fill(held_ref.unsqueeze(-2), -1e9)
         frame_logp = torch.log_softmax(frame_logits, -1)  # [*B, K, F1]
@@ -477,7 +564,8 @@ class KeyPoseHead(ChunkHead):
                 "frames": ref, "anchor_target": anchor_target,
                 # indices among ref (the world is 0): the tcp's frames, and the frames that turn with an object
                 "tcp_frames": [] if tcp_i is None else [1 + tcp_i, 1 + len(layout.keys) + full.index(tcp_i)],
-                "rotating_frames": [1 + i for i in full]}
+                "rotating_frames": [1 + i for i in full]
+                + list(range(1 + len(layout.keys) + len(full), ref.shape[-2]))}
 
     def predict(self, dist: dict) -> torch.Tensor:
         """The most likely (anchor, frame, offset) candidate, and the gripper (open: +1;

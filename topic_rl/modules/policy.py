@@ -65,6 +65,7 @@ def make_policy(
     keypose_min_move: tuple[float, float] | None = (0.005, 0.05),
     keypose_templates: str = "seeded",
     keypose_held_frames: bool = False,
+    keypose_toward_frames: bool = False,
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -86,8 +87,9 @@ def make_policy(
     gripper, executed by :class:`~topic_rl.envs.keypose_env.KeyPoseEnv`), each relative to a
     frame of the observation (``keypose_prototypes`` learned offset templates,
     ``keypose_anchors``: may move a held object's frame, ``keypose_min_move``,
-    ``keypose_templates`` and ``keypose_held_frames``: the head's ``anchors``, ``min_move``,
-    ``templates`` and ``held_frames``, their defaults the recipes' but the last); ``head`` and the diffusion settings are then unused.
+    ``keypose_templates``, ``keypose_held_frames`` and ``keypose_toward_frames``: the head's
+    ``anchors``, ``min_move``, ``templates``, ``held_frames`` and ``toward_frames``, their
+    defaults the recipes'); ``head`` and the diffusion settings are then unused.
     ``"dense"`` (the baseline) predicts ``horizon`` control actions."""
     if action not in ACTION_SPACES:
         raise ValueError(f"policy action must be one of {ACTION_SPACES}, got {action!r}")
@@ -123,19 +125,19 @@ def make_policy(
         # the head last: the modules before it draw their initial weights as they always did
         _head_module(action, head, width, horizon, action_dim, diffusion_steps,
                      diffusion_sample_steps, max_entry_dim, keypose_prototypes, keypose_anchors,
-                     keypose_min_move, keypose_templates, keypose_held_frames),
+                     keypose_min_move, keypose_templates, keypose_held_frames, keypose_toward_frames),
     )
 
 
 def _head_module(action: str, head: str, width: int, horizon: int, action_dim: int,
                  diffusion_steps: int, diffusion_sample_steps: int, max_entry_dim: int,
                  prototypes: int, anchors: bool | str, min_move: tuple[float, float] | None,
-                 templates: str, held_frames: bool = False) -> TensorDictModule:
+                 templates: str, held_frames: bool = False, toward_frames: bool = False) -> TensorDictModule:
     features = [("features", "x"), ("features", "mask")]
     if action == "keypose":
         return TensorDictModule(KeyPoseHead(width, horizon, max_entry_dim, prototypes, anchors=anchors,
                                             min_move=min_move, templates=templates,
-                                            held_frames=held_frames),
+                                            held_frames=held_frames, toward_frames=toward_frames),
                                 in_keys=features + ["observation", ("obs_tokens", "names")],
                                 out_keys=[ACTION_KEY])
     return TensorDictModule(_make_head(head, width, horizon, action_dim, diffusion_steps,

@@ -340,7 +340,7 @@ class KeyPoseHead(ChunkHead):
             rel = targets[:, None, :3] - frames  # [N*K, F, 3]: offsets with the world's axes
             nearest = (rel.norm(dim=-1) + cost).argmin(-1)
             seeds = torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1)[:, None]
-            valid = torch.ones(seeds.shape[:2], dtype=torch.bool)
+            valid = torch.ones(seeds.shape[:2], dtype=torch.bool, device=seeds.device)
             if self.toward_frames:
                 more, ok = self._toward_seeds(poses, layout, nearest, cost, targets[:, :7], k)
                 seeds, valid = torch.cat([seeds, more], 1), torch.cat([valid, ok], 1)
@@ -369,7 +369,7 @@ class KeyPoseHead(ChunkHead):
             err = errors(poses[:, None, None], opening[:, None, None], offsets[idx][None], opens[idx][None, :, None])
             return err.masked_fill(~masks[idx][None], float("inf")).min(-1).values
 
-        everything = torch.arange(len(offsets))
+        everything = torch.arange(len(offsets), device=offsets.device)
         gap = torch.full((len(offsets),), float("inf"))
         if used:  # how far each key pose is from the templates it could use
             gap = fit(templates[used], self.proto_gripper[used] > 0, everything).min(0).values
@@ -409,18 +409,18 @@ class KeyPoseHead(ChunkHead):
         frame (``nearest [N*K]``; ``poses [N, F, 7]``): ``[N*K, V, 7]`` and which are frames at
         all ``[N*K, V]`` (not where the nearest frame is the tcp, or the faced one is held:
         ``cost`` inf)."""
-        pairs = toward_pairs(layout)
-        origins = sorted({a for a, _ in pairs})
-        per = len(pairs) // max(1, len(origins))  # every origin faces each other object once
+        pairs, device = toward_pairs(layout), targets.device
         if not pairs:
-            return targets.new_zeros(len(targets), 0, 7), torch.zeros(len(targets), 0, dtype=torch.bool)
+            return targets.new_zeros(len(targets), 0, 7), torch.zeros(len(targets), 0, dtype=torch.bool, device=device)
+        origins = sorted({a for a, _ in pairs})
+        per = len(pairs) // len(origins)  # every origin faces each other object once, in order
         frames = toward_poses(poses, pairs).unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(pairs), 7)
-        block = torch.full((len(layout.keys),), -1, dtype=torch.long)
-        block[origins] = torch.arange(len(origins))
-        which = block[nearest].clamp_min(0)[:, None] * per + torch.arange(per)  # [N*K, V]
-        rows = torch.arange(len(targets))[:, None]
+        block = torch.full((len(layout.keys),), -1, dtype=torch.long, device=device)
+        block[origins] = torch.arange(len(origins), device=device)
+        which = block[nearest].clamp_min(0)[:, None] * per + torch.arange(per, device=device)  # [N*K, V]
+        rows = torch.arange(len(targets), device=device)[:, None]
         local = pose_mul(pose_inv(frames[rows, which]), targets[:, None].expand(-1, per, -1))
-        faced = torch.tensor([b for _, b in pairs])[which]
+        faced = torch.tensor([b for _, b in pairs], device=device)[which]
         ok = (block[nearest] >= 0)[:, None] & torch.isfinite(cost[rows, faced])
         return local, ok
 
@@ -467,8 +467,7 @@ class KeyPoseHead(ChunkHead):
         # every entry at the held object's position is that object under another name
         # (ManiSkill's PokeCube-v1 reports the peg's position as ``goal_pos``): the tcp aside
         same = (frames[..., :3] - held_pos).norm(dim=-1) < SAME_BODY_RADIUS  # [*B, F]
-        if tcp_i is not None:
-            same[..., tcp_i] = False
+        same[..., tcp_i] = False
         same.scatter_(-1, torch.tensor(objects, device=device)[which].unsqueeze(-1), True)
         aligned = same[..., full]
         mask = torch.cat([torch.zeros_like(same[..., :1]), same, aligned], -1)

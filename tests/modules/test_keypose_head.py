@@ -263,7 +263,8 @@ def test_scene_seen_from_the_gripper_translates_the_prediction_exactly(tiny_suit
         assert torch.allclose(dist[key], dist_moved[key], atol=1e-5)
     observed = dist["candidates"][..., 1:, :, :]  # [B, K, A, F, P, 7]: frame 0 is the world
     moved_obs = dist_moved["candidates"][..., 1:, :, :]
-    assert observed.shape[-3:-1] == (5, 64)  # goal, obj, tcp, and obj, tcp with the world's axes; 64 templates
+    # goal, obj, tcp, obj and tcp with the world's axes, goal -> obj and obj -> goal; 64 templates
+    assert observed.shape[-3:-1] == (7, 64)
     assert torch.allclose(moved_obs[..., :3] - observed[..., :3], shift, atol=1e-5)
     assert torch.allclose(moved_obs[..., 3:], observed[..., 3:], atol=1e-5)
     # seen in world positions, the same policy's decisions follow the positions
@@ -505,6 +506,6 @@ def test_a_toward_frame_turns_a_strike_with_the_goals_direction():
     p = head.distribution(features, torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool), obs)["frame_logp"].exp()
     assert (p[..., [1, 4, 6, 7]] == 0).all() and (p[..., [2, 3, 5]] > 0).all()
     # without toward frames the same two key poses need a template each
-    plain = KeyPoseHead(width=32, prototypes=8, anchors=False)
+    plain = KeyPoseHead(width=32, prototypes=8, anchors=False, toward_frames=False)
     plain.fit_targets([TensorDict({"observation": obs, "action_chunk": targets[:, None]}, [2])])
     assert plain.template_used.sum() == 2

@@ -102,7 +102,7 @@ def make_cfg_policy(cfg, suite, encoder, state_entries=()):
                        keypose_anchors=cfg.policy.get("keypose_anchors", True),
                        keypose_templates=cfg.policy.get("keypose_templates", "all"),
                        keypose_held_frames=cfg.policy.get("keypose_held_frames", True),
-                       keypose_toward_frames=cfg.policy.get("keypose_toward_frames", False),  # before 2026-12-22
+                       keypose_toward_frames=cfg.policy.get("keypose_toward_frames", False),
                        keypose_min_move=_min_move(cfg.policy.get("keypose_min_move")))
 
 

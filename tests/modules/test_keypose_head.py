@@ -263,8 +263,7 @@ def test_scene_seen_from_the_gripper_translates_the_prediction_exactly(tiny_suit
         assert torch.allclose(dist[key], dist_moved[key], atol=1e-5)
     observed = dist["candidates"][..., 1:, :, :]  # [B, K, A, F, P, 7]: frame 0 is the world
     moved_obs = dist_moved["candidates"][..., 1:, :, :]
-    # goal, obj, tcp, obj and tcp with the world's axes, goal -> obj and obj -> goal; 64 templates
-    assert observed.shape[-3:-1] == (7, 64)
+    assert observed.shape[-3:-1] == (5, 64)  # goal, obj, tcp, and obj, tcp with the world's axes; 64 templates
     assert torch.allclose(moved_obs[..., :3] - observed[..., :3], shift, atol=1e-5)
     assert torch.allclose(moved_obs[..., 3:], observed[..., 3:], atol=1e-5)
     # seen in world positions, the same policy's decisions follow the positions

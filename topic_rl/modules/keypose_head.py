@@ -244,7 +244,7 @@ class KeyPoseHead(ChunkHead):
     def __init__(self, width: int, horizon: int = 1, max_entry_dim: int = 32, prototypes: int = 64,
                  hidden: int = 256, anchors: bool | str = "held",
                  min_move: tuple[float, float] | None = (0.005, 0.05), templates: str = "seeded",
-                 held_frames: bool = False, toward_frames: bool = True):
+                 held_frames: bool = False, toward_frames: bool = False):
         super().__init__(width, horizon, KEYPOSE_DIM)
         if not (isinstance(anchors, bool) or anchors in ANCHORS):
             raise ValueError(f"anchors must be one of (True, False, {', '.join(map(repr, ANCHORS))}), got {anchors!r}")

@@ -32,6 +32,7 @@ from utils import (  # noqa: E402
     make_logger,
     make_suite,
     make_targets,
+    write_base_fingerprint,
 )
 
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
@@ -76,6 +77,7 @@ def run(cfg: DictConfig) -> float:
         extra.append(signature)
     base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)
     base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
+    write_base_fingerprint(base_dir, cfg, suite)
     # settings that change no result, and wordings at its default (runs from before it resume)
     identity = OmegaConf.masked_copy(cfg, [k for k in cfg if k not in ("logger", "out_root", "shot_seed_episodes", "progress", "base_threads")
                                            and not (k == "wordings" and cfg[k] == "instruction")])

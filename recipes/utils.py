@@ -11,6 +11,8 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 
 
+BASE_FINGERPRINT = "fingerprint.json"  # a grid's shared base: the settings of its policy.pt
+
 def make_suite(name: str):
     """``envs/<name>.yaml`` or a path."""
     from topic_rl.envs import load_suite
@@ -47,9 +49,11 @@ def _without_removed_overrides(overrides) -> list:
 
 def read_policy_file(path, flag: str) -> dict:
     """``{"policy": state dict, "fingerprint": settings or None}`` of a saved policy: a grid's
-    shared base ``policy.pt`` (a bare state dict), or ``recipes/base.py``'s training checkpoint
-    and ``tools/bench_keypose_shots.py --save-policy``'s file (both with the settings they were
+    shared base ``policy.pt`` (a bare state dict, its settings in the ``BASE_FINGERPRINT``
+    file beside it), or ``recipes/base.py``'s training checkpoint and
+    ``tools/bench_keypose_shots.py --save-policy``'s file (both with the settings they were
     trained under). ``flag`` names the option the path came from in the error."""
+    import json
     import sys
 
     path = Path(path)
@@ -58,7 +62,27 @@ def read_policy_file(path, flag: str) -> dict:
     state = torch.load(path, map_location="cpu", weights_only=False)
     if isinstance(state, dict) and "policy" in state and "fingerprint" in state:
         return {"policy": state["policy"], "fingerprint": state["fingerprint"]}
+    beside = path.parent / BASE_FINGERPRINT
+    if beside.is_file():
+        return {"policy": state, "fingerprint": json.loads(beside.read_text())}
+    # options such as toward frames add no parameters: nothing in the weights says they were on
+    print(f"{flag} {path}: no settings saved with it (no {BASE_FINGERPRINT} beside it: a grid's base "
+          "from before 2026-12-23); it is read with the recipes' policy defaults, so pass every "
+          "policy option it was trained with as an override", file=sys.stderr)
     return {"policy": state, "fingerprint": None}
+
+
+def write_base_fingerprint(base_dir: Path, cfg, suite) -> None:
+    """The settings a grid's shared base session is trained under, beside its ``policy.pt``
+    (which is a bare state dict), so that tools reading that file read it as it was trained
+    (:func:`read_policy_file`). The folder's name hashes the same settings: written once."""
+    import json
+
+    from topic_rl.io import atomic_write_text
+
+    path = Path(base_dir) / BASE_FINGERPRINT
+    if not path.is_file():
+        atomic_write_text(path, json.dumps(base_fingerprint(cfg, suite), indent=1, sort_keys=True))
 
 
 def saved_policy_config(saved: dict | None, overrides=()):

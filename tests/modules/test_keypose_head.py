@@ -508,3 +508,28 @@ def test_a_toward_frame_turns_a_strike_with_the_goals_direction():
     plain = KeyPoseHead(width=32, prototypes=8, anchors=False, toward_frames=False)
     plain.fit_targets([TensorDict({"observation": obs, "action_chunk": targets[:, None]}, [2])])
     assert plain.template_used.sum() == 2
+
+
+def test_a_template_covers_a_new_key_pose_only_through_its_own_kind_of_frame():
+    """One demo's grasp whose yaw, in the frame facing the other cube, happens to match a base
+    template is not covered by it (the object shift breaks that match in training, and the
+    grasp would be left without a template): base templates cover through the world's axes,
+    so the grasp gets a template of its own. A strike seeded from five demos in a toward frame
+    still covers them all with one template."""
+    quarter = torch.tensor([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])  # x toward +y
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    grasp_rot = pose_mul(torch.cat([torch.zeros(3), quarter]), torch.cat([torch.zeros(3), down]))[3:]
+    obs = TensorDict({"agent": {"qpos": torch.full((1, 9), 0.04)},
+                      "extra": {"tcp_pose": torch.cat([torch.tensor([0.0, 0.0, 0.3]), down])[None],
+                                "cubeA_pose": torch.tensor([[0.1, 0.0, 0.02, 1, 0, 0, 0]]),
+                                "cubeB_pose": torch.tensor([[0.1, 0.2, 0.02, 1, 0, 0, 0]])}}, [1])  # B along +y of A
+    grasp = torch.cat([torch.tensor([0.1, 0.0, 0.02]), grasp_rot, torch.tensor([-1.0])])[None, None]
+    part = TensorDict({"observation": obs, "action_chunk": grasp, "episode": torch.zeros(1, dtype=torch.long),
+                       "keyframe": torch.ones(1, dtype=torch.long)}, [1])
+    head = KeyPoseHead(width=32, prototypes=8, anchors=False, toward_frames=True)
+    head.template_used[0] = True  # a base template: the fingers down, in the frame facing B
+    head.proto_pos.data[0] = 0.0
+    head.proto_rot.data[0] = torch.tensor([1.0, 0, 0, 0, -1, 0])  # the rotation matrix of `down`
+    head.proto_gripper.data[0] = -2.0
+    assert head._seed_templates([part]) == [1]  # seeded: the base one covers only through B's direction
+    assert torch.allclose(matrix_to_quat(rotation_6d_to_matrix(head.proto_rot[1])), grasp_rot, atol=1e-5)

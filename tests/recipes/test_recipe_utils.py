@@ -1,5 +1,6 @@
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 from omegaconf import OmegaConf
@@ -82,7 +83,7 @@ def test_tools_build_the_recipes_policy_with_a_saved_policys_own_settings(tmp_pa
     from the FSAIL recipe's config (they once built make_policy's defaults, another head),
     a saved policy's settings over it, the command line's over both."""
     import pytest
-    from utils import read_policy_file, saved_policy_config
+    from utils import read_policy_file, saved_policy_config, write_base_fingerprint
 
     recipe = OmegaConf.load(Path(__file__).resolve().parents[2] / "recipes" / "config" / "fsail.yaml")
     assert saved_policy_config(None).policy == recipe.policy
@@ -94,6 +95,14 @@ def test_tools_build_the_recipes_policy_with_a_saved_policys_own_settings(tmp_pa
     assert cfg.policy.keypose_anchors is True and cfg.policy.keypose_min_move is None
     torch.save({"w": torch.zeros(1)}, tmp_path / "bare.pt")  # a grid's shared base: a bare state dict
     assert read_policy_file(tmp_path / "bare.pt", "--base-policy")["fingerprint"] is None
+    # ... whose settings the grid writes beside it (toward frames add no weights to tell them by)
+    base = tmp_path / "base" / "seed0-abc"
+    base.mkdir(parents=True)
+    torch.save({"w": torch.zeros(1)}, base / "policy.pt")
+    cfg = OmegaConf.merge(recipe, {"policy": {"keypose_toward_frames": True}})
+    write_base_fingerprint(base, cfg, SimpleNamespace(name="mini"))
+    read = read_policy_file(base / "policy.pt", "--base-policy")
+    assert saved_policy_config(read).policy.keypose_toward_frames is True
     with pytest.raises(SystemExit, match="--policy .*missing.pt: no such file"):
         read_policy_file(tmp_path / "missing.pt", "--policy")
     with pytest.raises(Exception, match="keypose_anchor"):  # a misspelt setting is refused

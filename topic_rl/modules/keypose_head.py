@@ -310,7 +310,7 @@ class KeyPoseHead(ChunkHead):
         as many as one of its demos has key frames, using at most half the free templates
         (later sessions keep the rest).
         Deterministic; returns the templates seeded."""
-        offsets, masks, grips, owner, budget = [], [], [], [], {}
+        offsets, masks, grips, owner, demo, budget = [], [], [], [], [], {}
         for part, td in enumerate(parts):
             targets = td["action_chunk"].reshape(-1, td["action_chunk"].shape[-1]).float()
             layout = frame_layout(td["observation"], self.max_entry_dim)
@@ -348,15 +348,26 @@ class KeyPoseHead(ChunkHead):
             masks.append(valid)
             grips.append(targets[:, 7])
             owner.append(torch.full((len(rel),), part))
+            # samples that do not say which demo they are from count as a demo each
+            episode = td["episode"].reshape(-1) if "episode" in td.keys() else torch.arange(td.numel())
+            demo.append(episode.repeat_interleave(k) * len(parts) + part)  # per key pose, unique across parts
             budget[part] = keyframes_per_demo(td)
         if not offsets:
             return []
-        # each key pose's seeds: its offset from its nearest frame with the world's axes, then
-        # (toward_frames) from each toward frame there; a template covers it through any
+        # each key pose's seeds: its offset from its nearest frame with the world's axes (column
+        # 0), then (toward_frames) from each toward frame there. A template covers a key pose
+        # through the kind of frame it was seeded in: one seeded in the world's axes (and every
+        # template seeded before, whose frames are not known) through column 0 only, one seeded
+        # in a toward frame through any toward frame. Any frame at all would let a template
+        # cover one demo's key pose by chance (a grasp whose yaw happens to lie within the
+        # tolerance of a base template's in the frame facing the other cube), which the object
+        # shift then breaks in training, and no template is left for that key pose.
         width = max(o.shape[1] for o in offsets)
         masks = torch.cat([torch.cat([m, m.new_zeros(len(m), width - m.shape[1])], 1) for m in masks])  # [M, V]
         offsets = torch.cat([torch.cat([o, o[:, :1].expand(-1, width - o.shape[1], -1)], 1) for o in offsets])
-        grips, owner = torch.cat(grips), torch.cat(owner)
+        grips, owner, demo = torch.cat(grips), torch.cat(owner), torch.cat(demo)
+        world_column = torch.zeros(width, dtype=torch.bool, device=masks.device)
+        world_column[0] = True
         templates = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
         used = self.template_used.nonzero().flatten().tolist()
         free = (~self.template_used).nonzero().flatten().tolist()
@@ -365,14 +376,17 @@ class KeyPoseHead(ChunkHead):
         def errors(poses, opening, to, to_opening):  # a template with the other gripper does not cover
             return keypose_errors(poses, to) + 1e3 * (opening != to_opening)
 
-        def fit(poses, opening, idx):  # [T, len(idx)]: each template's error on key poses idx, best seed
+        def fit(poses, opening, idx, toward):  # [T, len(idx)]: each template's error on key poses
+            # idx through its kind of frame (``toward [T]``), its best seed there
             err = errors(poses[:, None, None], opening[:, None, None], offsets[idx][None], opens[idx][None, :, None])
-            return err.masked_fill(~masks[idx][None], float("inf")).min(-1).values
+            kind = torch.where(toward[:, None], ~world_column[None], world_column[None])  # [T, V]
+            return err.masked_fill(~(masks[idx][None] & kind[:, None]), float("inf")).min(-1).values
 
         everything = torch.arange(len(offsets), device=offsets.device)
         gap = torch.full((len(offsets),), float("inf"))
         if used:  # how far each key pose is from the templates it could use
-            gap = fit(templates[used], self.proto_gripper[used] > 0, everything).min(0).values
+            gap = fit(templates[used], self.proto_gripper[used] > 0, everything,
+                      torch.zeros(len(used), dtype=torch.bool)).min(0).values
         seeded, turn, count = [], 0, dict.fromkeys(budget, 0)
         for slot in free[: max(1, len(free) // 2)]:
             # a task seeds at most one template per key frame of its demos: a task whose key
@@ -385,13 +399,19 @@ class KeyPoseHead(ChunkHead):
             turn = part + 1
             # the uncovered key pose that covers the most others of its task (a phase's
             # centre, not its outlier: the budget is one template per phase), on at most
-            # COVER_SAMPLES of them, evenly spaced
+            # COVER_SAMPLES of them, evenly spaced: first the most demos, then the world's
+            # axes over a toward frame (one demo fits both), then the most key poses
             cand = ((owner == part) & (gap > tolerance)).nonzero().flatten()
             cand = cand[:: max(1, math.ceil(len(cand) * width / COVER_SAMPLES))]
             seeds = offsets[cand].reshape(-1, 7)  # [C * V, 7]: every seed of every candidate
-            covers = (fit(seeds, opens[cand].repeat_interleave(width), cand) <= tolerance).sum(-1)
-            best = int(covers.masked_fill(~masks[cand].reshape(-1), -1).argmax())
+            toward = (~world_column).repeat(len(cand))  # [C * V]: the seed's kind of frame
+            covered = fit(seeds, opens[cand].repeat_interleave(width), cand, toward) <= tolerance  # [C * V, C]
+            which = torch.unique(demo[cand], return_inverse=True)[1]  # [C]: each candidate's demo
+            demos = (covered.float() @ torch.nn.functional.one_hot(which).float() > 0).sum(-1)
+            score = (demos * 2 + (~toward).long()) * (len(cand) + 1) + covered.sum(-1)
+            best = int(score.masked_fill(~masks[cand].reshape(-1), -1).argmax())
             i, seed = int(cand[best // width]), offsets[cand[best // width], best % width]
+            seed_toward = bool(toward[best])
             self.proto_pos[slot] = seed[:3]
             self.proto_rot[slot] = matrix_to_rotation_6d(quat_to_matrix(standardize(seed[3:])))
             self.proto_gripper[slot] = 2.0 if grips[i] > 0 else -2.0
@@ -399,7 +419,7 @@ class KeyPoseHead(ChunkHead):
             self.template_used[slot] = True
             seeded.append(slot)
             count[part] += 1
-            gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything)[0])
+            gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything, torch.tensor([seed_toward]))[0])
         return seeded
 
     def _toward_seeds(self, poses: torch.Tensor, layout: FrameLayout, nearest: torch.Tensor,

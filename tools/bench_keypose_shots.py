@@ -77,9 +77,6 @@ def main(argv=None) -> int:
                              "(repeatable)")
     parser.add_argument("--object-shift", type=float, default=0.0,
                         help="each object's own random shift in training (metres; BCConfig.object_shift)")
-    parser.add_argument("--scene-rotation", type=float, default=0.0,
-                        help="the scene turned about the vertical at random in training (radians; "
-                             "BCConfig.scene_rotation)")
     parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
     parser.add_argument("--base-policy", default=None,
                         help="a base session's policy.pt (a grid's shared base, or recipes/base.py's "
@@ -140,7 +137,6 @@ def main(argv=None) -> int:
     if not args.load_policy:
         BCTrainer(policy, BCConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                    warmup_steps=args.warmup, object_shift=args.object_shift,
-                                   scene_rotation=args.scene_rotation,
                                    progress=False)).fit(part)
     train_s = time.time() - t0
     if args.save_policy and not args.load_policy:
@@ -155,8 +151,7 @@ def main(argv=None) -> int:
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "steps": args.steps,
            "policy": OmegaConf.to_container(cfg.policy, resolve=True), "overrides": policy_overrides(args),
-           "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift,
-           "scene_rotation": args.scene_rotation, "wordings": args.wordings,
+           "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
            "refine_held": args.refine_held, "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")

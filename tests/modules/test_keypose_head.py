@@ -505,7 +505,7 @@ def test_a_toward_frame_turns_a_strike_with_the_goals_direction():
     p = head.distribution(features, torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool), obs)["frame_logp"].exp()
     assert (p[..., [1, 4, 6, 7]] == 0).all() and (p[..., [2, 3, 5]] > 0).all()
     # without toward frames the same two key poses need a template each
-    plain = KeyPoseHead(width=32, prototypes=8, anchors=False, toward_frames=False)
+    plain = KeyPoseHead(width=32, prototypes=8, anchors=False)
     plain.fit_targets([TensorDict({"observation": obs, "action_chunk": targets[:, None]}, [2])])
     assert plain.template_used.sum() == 2
 
@@ -514,8 +514,7 @@ def test_a_template_covers_a_new_key_pose_only_through_its_own_kind_of_frame():
     """One demo's grasp whose yaw, in the frame facing the other cube, happens to match a base
     template is not covered by it (the object shift breaks that match in training, and the
     grasp would be left without a template): base templates cover through the world's axes,
-    so the grasp gets a template of its own. A strike seeded from five demos in a toward frame
-    still covers them all with one template."""
+    so the grasp gets a template of its own."""
     quarter = torch.tensor([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])  # x toward +y
     down = torch.tensor([0.0, 1.0, 0.0, 0.0])
     grasp_rot = pose_mul(torch.cat([torch.zeros(3), quarter]), torch.cat([torch.zeros(3), down]))[3:]
@@ -533,3 +532,30 @@ def test_a_template_covers_a_new_key_pose_only_through_its_own_kind_of_frame():
     head.proto_gripper.data[0] = -2.0
     assert head._seed_templates([part]) == [1]  # seeded: the base one covers only through B's direction
     assert torch.allclose(matrix_to_quat(rotation_6d_to_matrix(head.proto_rot[1])), grasp_rot, atol=1e-5)
+
+
+def test_a_grasp_at_the_cubes_origin_is_seeded_in_no_toward_frame():
+    """Five demos whose grasp yaw happens to follow the direction to the other cube: a toward
+    frame would cover all five with one template, and turn every later grasp with that
+    direction. A key pose at a frame's origin has no displacement for a direction to explain,
+    so it is seeded with the world's axes."""
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    yaws = torch.tensor([0.3, 0.9, 1.5, 2.1, 2.7])  # apart by more than the tolerance
+    n = len(yaws)
+    turn = torch.stack([torch.cos(yaws / 2), torch.zeros(n), torch.zeros(n), torch.sin(yaws / 2)], -1)
+    rots = pose_mul(torch.cat([torch.zeros(n, 3), turn], -1), torch.cat([torch.zeros(n, 3), down.expand(n, 4)], -1))[:, 3:]
+    cube_a = torch.tensor([0.1, 0.0, 0.02])
+    cube_b = cube_a + 0.2 * torch.stack([torch.cos(yaws), torch.sin(yaws), torch.zeros(n)], -1)
+    ident = torch.tensor([1.0, 0, 0, 0]).expand(n, 4)
+    obs = TensorDict({"agent": {"qpos": torch.full((n, 9), 0.04)},
+                      "extra": {"tcp_pose": torch.cat([torch.tensor([0.0, 0.0, 0.3]), down]).expand(n, 7).clone(),
+                                "cubeA_pose": torch.cat([cube_a.expand(n, 3), ident], -1),
+                                "cubeB_pose": torch.cat([cube_b, ident], -1)}}, [n])
+    grasp = torch.cat([cube_a.expand(n, 3), rots, -torch.ones(n, 1)], -1)[:, None]
+    part = TensorDict({"observation": obs, "action_chunk": grasp, "episode": torch.arange(n),
+                       "keyframe": torch.ones(n, dtype=torch.long)}, [n])
+    head = KeyPoseHead(width=32, prototypes=8, anchors=False, toward_frames=True)
+    assert head._seed_templates([part]) == [0]  # one key frame per demo: one template
+    seeded = matrix_to_quat(rotation_6d_to_matrix(head.proto_rot[0]))
+    assert (seeded * rots).sum(-1).abs().max() > 1 - 1e-5  # one demo's own rotation, in the world's axes
+    assert (seeded * rots).sum(-1).abs().min() < 0.99  # so not the others'

@@ -1,8 +1,7 @@
 import torch
 from tensordict import TensorDict
 
-from topic_rl.objectives.keypose import rotate_scene, shift_objects
-from topic_rl.poses import pose_inv, pose_mul
+from topic_rl.objectives.keypose import shift_objects
 
 
 def _stack_scene(tcp, cube_a, cube_b, target):
@@ -111,27 +110,3 @@ def test_an_object_beside_a_point_set_gets_its_own_shift():
     obj_shift = e["obj_pose"][:, :3] - torch.tensor([-0.2, -0.2, 0.02])
     assert obj_shift.abs().sum() > 0 and shape_shift.abs().sum() > 0
     assert not torch.allclose(shape_shift, obj_shift, atol=1e-4)
-
-
-def test_a_turned_scene_keeps_every_offset_in_an_objects_frame():
-    t = torch.tensor
-    scenes = torch.stack([
-        _stack_scene(t([0.0, 0, 0.3]), t([0.1, 0.1, 0.02]), t([-0.1, -0.1, 0.02]), t([0.1, 0.1, 0.08])),
-        _stack_scene(t([0.0, 0, 0.2]), t([0.0, 0, 0.19]), t([-0.2, 0.1, 0.02]), t([-0.1, 0.1, 0.07])),
-    ])
-    before = scenes.clone()
-    rotate_scene(scenes, 1.0, generator=torch.Generator().manual_seed(0))
-    extra, old = scenes["observation", "extra"], before["observation", "extra"]
-    # the scene moved, as one rigid body: each key pose is where it was in cube B's frame
-    assert not torch.allclose(extra["cubeB_pose"], old["cubeB_pose"])
-    local = pose_mul(pose_inv(extra["cubeB_pose"]), scenes["action_chunk"][:, 0, :7])
-    local_before = pose_mul(pose_inv(old["cubeB_pose"]), before["action_chunk"][:, 0, :7])
-    assert torch.allclose(local, local_before, atol=1e-5)
-    # ... but not in the world's axes at B: the offset turned
-    offset = scenes["action_chunk"][:, 0, :3] - _pos(scenes, "cubeB_pose")
-    assert not torch.allclose(offset, before["action_chunk"][:, 0, :3] - _pos(before, "cubeB_pose"), atol=1e-3)
-    # heights, the relative vectors and the gripper stay consistent
-    assert torch.allclose(_pos(scenes, "tcp_pose")[:, 2], _pos(before, "tcp_pose")[:, 2])
-    assert torch.allclose(extra["cubeA_to_cubeB_pos"], _pos(scenes, "cubeB_pose") - _pos(scenes, "cubeA_pose"), atol=1e-6)
-    assert torch.allclose(extra["tcp_to_cubeA_pos"], _pos(scenes, "cubeA_pose") - _pos(scenes, "tcp_pose"), atol=1e-6)
-    assert torch.equal(scenes["action_chunk"][..., 7], before["action_chunk"][..., 7])

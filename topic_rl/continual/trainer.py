@@ -47,7 +47,6 @@ class BCConfig:
     grad_clip: float = 1.0
     loss_function: str = "l1"
     object_shift: float = 0.0  # key poses: each object's own random shift in training (m; 0: off)
-    scene_rotation: float = 0.0  # key poses: the scene turned about the vertical in training (rad; 0: off)
     gripper_weight: float = 1.0  # key poses: a wrong gripper's cost in KeyPoseLoss, in units of pose error
     action_norm: bool = True  # base session: fit the head's action normalisation on its data
     checkpoint_every: int = 500
@@ -107,19 +106,17 @@ class DiffusionChunkLoss(LossModule):
 
 
 def make_bc_loss(policy: nn.Module, loss_function: str = "l1", object_shift: float = 0.0,
-                 gripper_weight: float = 1.0, scene_rotation: float = 0.0) -> LossModule:
+                 gripper_weight: float = 1.0) -> LossModule:
     """The BC loss of ``policy``'s head: torchrl's ``BCLoss`` on action chunks in normalised
     action units, padded steps excluded, for the deterministic head (``loss_function`` the
     elementwise loss); :class:`DiffusionChunkLoss` for a diffusion head, whose loss is its
     denoising MSE whatever ``loss_function`` says; :class:`~topic_rl.objectives.KeyPoseLoss`
-    for a key-pose head (``object_shift``: its per-object augmentation, metres;
-    ``scene_rotation``: its turn of the whole scene, radians; ``gripper_weight``: a wrong
-    gripper's cost against pose error)."""
+    for a key-pose head (``object_shift``: its per-object augmentation, metres; ``gripper_weight``:
+    a wrong gripper's cost against pose error)."""
     if loss_function not in ELEMENTWISE_LOSSES:
         raise ValueError(f"loss_function must be one of {sorted(ELEMENTWISE_LOSSES)}, got {loss_function!r}")
     if isinstance(action_head(policy), KeyPoseHead):
-        return KeyPoseLoss(policy, object_shift=object_shift, gripper_weight=gripper_weight,
-                           rotate=scene_rotation)
+        return KeyPoseLoss(policy, object_shift=object_shift, gripper_weight=gripper_weight)
     if isinstance(action_head(policy), DiffusionChunkHead):
         return DiffusionChunkLoss(policy)
     loss = BCLoss(policy, loss_function=NormalizedActionLoss(action_head(policy), loss_function))
@@ -236,7 +233,7 @@ class BCTrainer:
             n == m and b is c for (n, b), (m, c) in zip(buffers, self._loss_buffers))
         if self._loss is None or not same:
             self._loss = make_bc_loss(self.policy, self.cfg.loss_function, self.cfg.object_shift,
-                                      self.cfg.gripper_weight, self.cfg.scene_rotation)
+                                      self.cfg.gripper_weight)
             self._loss_buffers = buffers
         return self._loss
 

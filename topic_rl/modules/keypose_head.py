@@ -71,6 +71,7 @@ TCP_FRAME = ("extra", "tcp_pose")
 COVER_SAMPLES = 1024  # key poses a template's seeding compares, per task and template
 FRAME_PRIOR_PENALTY = 0.2  # m: the world's and the tcp's extra distance in the nearest-frame prior
 KEYPOSE_DIM = 8
+TOWARD_MIN_OFFSET = 0.02  # m: a key pose this close to a frame's vertical axis is seeded in no toward frame there
 SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float error) is that object
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
 QPOS = ("agent", "qpos")
@@ -426,9 +427,10 @@ class KeyPoseHead(ChunkHead):
                       cost: torch.Tensor, targets: torch.Tensor, k: int
                       ) -> tuple[torch.Tensor, torch.Tensor]:
         """Each key pose ``targets [N*K, 7]`` as an offset in every toward frame at its nearest
-        frame (``nearest [N*K]``; ``poses [N, F, 7]``): ``[N*K, V, 7]`` and which are frames at
-        all ``[N*K, V]`` (not where the nearest frame is the tcp, or the faced one is held:
-        ``cost`` inf)."""
+        frame (``nearest [N*K]``; ``poses [N, F, 7]``): ``[N*K, V, 7]`` and which are seeds at
+        all ``[N*K, V]`` (not where the nearest frame is the tcp, the faced one is held:
+        ``cost`` inf, or the key pose lies within ``TOWARD_MIN_OFFSET`` of the frame's
+        vertical axis)."""
         pairs, device = toward_pairs(layout), targets.device
         if not pairs:
             return targets.new_zeros(len(targets), 0, 7), torch.zeros(len(targets), 0, dtype=torch.bool, device=device)
@@ -442,6 +444,10 @@ class KeyPoseHead(ChunkHead):
         local = pose_mul(pose_inv(frames[rows, which]), targets[:, None].expand(-1, per, -1))
         faced = torch.tensor([b for _, b in pairs], device=device)[which]
         ok = (block[nearest] >= 0)[:, None] & torch.isfinite(cost[rows, faced])
+        # a key pose at the frame's origin (a grasp) has no displacement for the direction to
+        # explain, only a rotation, and that is the object's own or the world's: a toward
+        # frame would turn a grasp with the other cube's direction, not with the cube's yaw
+        ok = ok & (local[..., :2].norm(dim=-1) >= TOWARD_MIN_OFFSET)
         return local, ok
 
     @staticmethod

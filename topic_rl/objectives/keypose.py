@@ -25,9 +25,7 @@ and offsets that do not depend on where things are; relative entries (``tcp_to_o
 and the joint state are left as they are. With ``object_shift`` > 0 each object then moves
 on its own as well (:func:`shift_objects`): one demo shows one layout of the objects, and
 a phase read from how far the cube lies from the goal is a phase that the next layout
-breaks. With ``rotate`` > 0 the whole scene is then turned about the vertical by up to that
-many radians (:func:`rotate_scene`, PerAct's and RVT's augmentation), so that an offset in
-the world's axes does not explain what one in an object's or a toward frame does.
+breaks.
 
 Example:
     >>> loss = KeyPoseLoss(policy)  # doctest: +SKIP
@@ -53,8 +51,6 @@ from topic_rl.modules.keypose_head import (
     keypose_errors,
 )
 from topic_rl.modules.policy import split_at_head
-from topic_rl.modules.tokenizers import TCP_KEY as TCP_FRAME
-from topic_rl.poses import identity_pose, pose_mul
 
 ACTION_KEY = "action_chunk"
 PAD_KEY = "action_is_pad"
@@ -67,13 +63,13 @@ class KeyPoseLoss(LossModule):
     def __init__(self, policy: TensorDictSequential, *, tau: float = 1.0, rot_weight: float = 1.0,
                  near_weight: float = 0.05, world_penalty: float = FRAME_PRIOR_PENALTY, rotating_penalty: float = 0.01,
                  anchor_weight: float = 0.5, gripper_weight: float = 1.0, translate: float = 0.1,
-                 object_shift: float = 0.0, rotate: float = 0.0):
+                 object_shift: float = 0.0):
         super().__init__()
         self.front, self.head_in_keys, self.head = split_at_head(policy, KeyPoseHead, "KeyPoseLoss")
         self.tau, self.rot_weight = tau, rot_weight
         self.near_weight, self.world_penalty = near_weight, world_penalty
         self.rotating_penalty = rotating_penalty
-        self.translate, self.object_shift, self.rotate = translate, object_shift, rotate
+        self.translate, self.object_shift = translate, object_shift
         self.anchor_weight, self.gripper_weight = anchor_weight, gripper_weight
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -85,8 +81,6 @@ class KeyPoseLoss(LossModule):
             translate_scene(tensordict, self.translate)
         if self.object_shift > 0 and self.training:
             shift_objects(tensordict, self.object_shift)
-        if self.rotate > 0 and self.training:
-            rotate_scene(tensordict, self.rotate)
         td = self.front(tensordict)
         dist = self.head.distribution(*(td.get(k) for k in self.head_in_keys))
         target = td.get(ACTION_KEY).float()  # [*B, K, 8]
@@ -149,72 +143,6 @@ def translate_scene(td: TensorDictBase, scale: float, generator: torch.Generator
     td.set("observation", obs)
     target = td.get(ACTION_KEY)
     td.set(ACTION_KEY, torch.cat([target[..., :3] + shift.unsqueeze(-2), target[..., 3:]], -1))
-
-
-def rotate_scene(td: TensorDictBase, max_angle: float, generator: torch.Generator | None = None) -> None:
-    """Turn each sample's scene about the vertical by one random angle of up to ``max_angle``
-    radians, as PerAct and RVT augment theirs: about the centre of the object and goal
-    positions, every pose-valued entry (the tcp's too) and point, every ``<a>_to_<b>_pos``
-    vector and the key-pose targets (positions and rotations). An offset in the world's axes
-    then no longer explains a demo's key pose, while one in an object's frame or a toward
-    frame still does: one demo of a strike toward a goal teaches the direction to the goal,
-    not the world's. The joint state is left as it is (PerAct's proprioception is the
-    gripper alone; here a turned scene reads as one whose base joint is off by the angle).
-    Entries are replaced, not written into.
-
-    Example:
-        >>> from tensordict import TensorDict
-        >>> td = TensorDict({"observation": {"extra": {
-        ...     "tcp_pose": torch.tensor([[0.0, 0, 0.2, 1, 0, 0, 0]]),
-        ...     "obj_pose": torch.tensor([[0.1, 0, 0.02, 1, 0, 0, 0]]),
-        ...     "goal_pos": torch.tensor([[-0.1, 0.0, 0.02]])}},
-        ...     "action_chunk": torch.tensor([[[0.15, 0, 0.02, 1, 0, 0, 0, 1]]])}, [1])
-        >>> rotate_scene(td, 3.0)
-        >>> obj, target = td["observation", "extra", "obj_pose"][0], td["action_chunk"][0, 0]
-        >>> round(float((target[:3] - obj[:3]).norm()), 4)  # the offset keeps its length
-        0.05
-    """
-    obs = td.get("observation")
-    batch = obs.batch_size
-    angle = (torch.rand(*batch, generator=generator) * 2 - 1) * max_angle
-    yaw = torch.stack([torch.cos(angle / 2), torch.zeros_like(angle), torch.zeros_like(angle),
-                       torch.sin(angle / 2)], -1)  # [*B, 4]
-    objects, frames = [], []
-    for key in obs.keys(include_nested=True, leaves_only=True):
-        key = (key,) if isinstance(key, str) else tuple(key)
-        numel = obs.get(key).reshape(*batch, -1).shape[-1]
-        if is_frame_entry(key, numel):
-            frames.append(key)
-            if key != TCP_FRAME:
-                objects.append(obs.get(key)[..., :3].float())
-    if not objects:
-        return
-    pivot = torch.stack(objects, -2).mean(-2)  # [*B, 3], on the table
-    pivot[..., 2] = 0
-    # the turn about the pivot as a pose: T(pivot) R T(-pivot); and R alone, for vectors
-    about = pose_mul(torch.cat([pivot, yaw], -1), torch.cat([-pivot, identity_pose(*batch)[..., 3:]], -1))
-    only = torch.cat([torch.zeros_like(pivot), yaw], -1)
-
-    def turn(v: torch.Tensor, by: torch.Tensor) -> torch.Tensor:
-        """Poses ``[*B, ..., 7]`` or points ``[*B, ..., 3]`` turned by ``by [*B, 7]``."""
-        g = by.reshape(*batch, *([1] * (v.dim() - len(batch) - 1)), 7).expand(*v.shape[:-1], 7)
-        pose = v.float() if v.shape[-1] == 7 else torch.cat([v.float(), identity_pose(*v.shape[:-1])[..., 3:]], -1)
-        return pose_mul(g, pose)[..., : v.shape[-1]].to(v.dtype)
-
-    obs = obs.clone(False)
-    for key in list(obs.keys(include_nested=True, leaves_only=True)):
-        key = (key,) if isinstance(key, str) else tuple(key)
-        value = obs.get(key)
-        numel = value.reshape(*batch, -1).shape[-1]
-        if key in frames:
-            obs.set(key, turn(value, about))
-        elif is_point_set(key, numel):
-            obs.set(key, turn(value.unflatten(-1, (-1, 3)), about).flatten(-2))
-        elif key[0] == "extra" and key[-1].endswith("_pos") and "_to_" in key[-1] and numel % 3 == 0:
-            obs.set(key, turn(value.reshape(*batch, -1, 3), only).reshape(value.shape))
-    td.set("observation", obs)
-    target = td.get(ACTION_KEY)  # [*B, K, 8]
-    td.set(ACTION_KEY, torch.cat([turn(target[..., :7], about), target[..., 7:]], -1))
 
 
 def _moved_name(moved: dict, name: str) -> str | None:

@@ -400,17 +400,20 @@ class KeyPoseHead(ChunkHead):
             turn = part + 1
             # the uncovered key pose that covers the most others of its task (a phase's
             # centre, not its outlier: the budget is one template per phase), on at most
-            # COVER_SAMPLES of them, evenly spaced: first the most demos, then the world's
-            # axes over a toward frame (one demo fits both), then the most key poses
+            # COVER_SAMPLES of them, evenly spaced. A key pose's toward seed is a candidate only
+            # where it covers more demos than its seed in the world's axes: one demo fits both,
+            # and one demo's several samples must not outvote the world's axes
             cand = ((owner == part) & (gap > tolerance)).nonzero().flatten()
             cand = cand[:: max(1, math.ceil(len(cand) * width / COVER_SAMPLES))]
             seeds = offsets[cand].reshape(-1, 7)  # [C * V, 7]: every seed of every candidate
             toward = (~world_column).repeat(len(cand))  # [C * V]: the seed's kind of frame
             covered = fit(seeds, opens[cand].repeat_interleave(width), cand, toward) <= tolerance  # [C * V, C]
-            which = torch.unique(demo[cand], return_inverse=True)[1]  # [C]: each candidate's demo
-            demos = (covered.float() @ torch.nn.functional.one_hot(which).float() > 0).sum(-1)
-            score = (demos * 2 + (~toward).long()) * (len(cand) + 1) + covered.sum(-1)
-            best = int(score.masked_fill(~masks[cand].reshape(-1), -1).argmax())
+            eligible = masks[cand].reshape(-1)
+            if width > 1:
+                which = torch.unique(demo[cand], return_inverse=True)[1]  # [C]: each candidate's demo
+                demos = (covered.float() @ torch.nn.functional.one_hot(which).float() > 0).sum(-1).view(-1, width)
+                eligible = eligible & (~toward | (demos > demos[:, :1]).reshape(-1))
+            best = int(covered.sum(-1).masked_fill(~eligible, -1).argmax())
             i, seed = int(cand[best // width]), offsets[cand[best // width], best % width]
             seed_toward = bool(toward[best])
             self.proto_pos[slot] = seed[:3]

@@ -13,6 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 BASE_FINGERPRINT = "fingerprint.json"  # a grid's shared base: the settings of its policy.pt
 
+
 def make_suite(name: str):
     """``envs/<name>.yaml`` or a path."""
     from topic_rl.envs import load_suite

@@ -387,7 +387,7 @@ class KeyPoseHead(ChunkHead):
         gap = torch.full((len(offsets),), float("inf"))
         if used:  # how far each key pose is from the templates it could use
             gap = fit(templates[used], self.proto_gripper[used] > 0, everything,
-                      torch.zeros(len(used), dtype=torch.bool)).min(0).values
+                      torch.zeros(len(used), dtype=torch.bool, device=masks.device)).min(0).values
         seeded, turn, count = [], 0, dict.fromkeys(budget, 0)
         for slot in free[: max(1, len(free) // 2)]:
             # a task seeds at most one template per key frame of its demos: a task whose key
@@ -415,7 +415,6 @@ class KeyPoseHead(ChunkHead):
                 eligible = eligible & (~toward | (demos > demos[:, :1]).reshape(-1))
             best = int(covered.sum(-1).masked_fill(~eligible, -1).argmax())
             i, seed = int(cand[best // width]), offsets[cand[best // width], best % width]
-            seed_toward = bool(toward[best])
             self.proto_pos[slot] = seed[:3]
             self.proto_rot[slot] = matrix_to_rotation_6d(quat_to_matrix(standardize(seed[3:])))
             self.proto_gripper[slot] = 2.0 if grips[i] > 0 else -2.0
@@ -423,7 +422,7 @@ class KeyPoseHead(ChunkHead):
             self.template_used[slot] = True
             seeded.append(slot)
             count[part] += 1
-            gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything, torch.tensor([seed_toward]))[0])
+            gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything, toward[best : best + 1])[0])
         return seeded
 
     def _toward_seeds(self, poses: torch.Tensor, layout: FrameLayout, nearest: torch.Tensor,

@@ -12,7 +12,7 @@ policy:
   heads: 4
   action: keypose        # keypose: the next key end-effector pose(s), reached by the executor (SPEC 2) | dense: H-step action chunks (the baseline)
   keyposes: 1            # K: key poses predicted per query (keypose; the executor reaches the first)
-  keypose_prototypes: 64 # offset templates the key-pose head chooses among
+  keypose_prototypes: 128 # offset templates the key-pose head chooses among; a session seeds at most half the free ones (fsail15's base: 64 for its 64 key frames; with 64, LiftPegUpright 0.00 against 0.92: BENCHMARKS.md)
   keypose_anchors: held  # keypose: the head may move an object frame instead of the tcp: held (only an object the fingers hold) | holding (the held object whenever there is one: better trained alone, no gain in the fsail15 base: BENCHMARKS.md, "Anchoring the held object") | true (any object) | false
   keypose_templates: seeded  # keypose: the candidate templates: seeded (only those seeded from demos so far) | all
   keypose_held_frames: false  # keypose: the object in the fingers may be a reference frame (true) or not

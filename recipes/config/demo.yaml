@@ -12,6 +12,9 @@ defaults:
   - override hydra/launcher: local
   - _self_
 suite: mini
+policy:
+  keypose_prototypes: 64  # mini's three base tasks seed 11 templates, so 64 leave every session its own;
+                          # the make-demo figures in BENCHMARKS.md were measured with 64 (128 not measured on mini)
 train:
   steps: 400
   batch_size: 128

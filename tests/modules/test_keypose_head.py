@@ -1,4 +1,5 @@
 import math
+import warnings
 
 import pytest
 import torch
@@ -331,7 +332,8 @@ def test_each_task_gets_its_turn_at_the_templates():
     many = part(torch.stack([torch.tensor([0.05 * i, 0.3, 0.0]) for i in range(20)]))
     few = part(torch.tensor([[0.0, 0.0, 0.05], [0.0, 0.0, 0.15]]))
     head = KeyPoseHead(width=32, prototypes=16)  # 8 templates for the base
-    head.fit_targets([many, few])
+    with pytest.warns(UserWarning, match=r"\(part 0 6 of more\)"):  # the long push: 6 of its 20
+        head.fit_targets([many, few])
     templates = head.proto_pos[head.template_used]
     for offset in few["action_chunk"][:, 0, :3]:
         assert (templates - offset).norm(dim=-1).min() < 1e-6
@@ -404,8 +406,31 @@ def test_a_task_seeds_at_most_one_template_per_key_frame():
     head.fit_targets([_seed_part(offsets, episodes=episodes, keyframes=keyframes)])
     assert head.template_used.sum() == 2
     unbounded = KeyPoseHead(width=32, prototypes=16)  # samples that do not say: up to half the free ones
-    unbounded.fit_targets([_seed_part(offsets)])
+    with pytest.warns(UserWarning, match="part 0 8 of more"):  # 10 distinct key poses
+        unbounded.fit_targets([_seed_part(offsets)])
     assert unbounded.template_used.sum() == 8
+
+
+def test_a_session_short_of_templates_names_the_tasks_left_without_one_per_key_frame():
+    """fsail15's ten base tasks ask for 64 templates and the base session may seed 32 of the
+    64: the tasks with the most key frames got 3 of 6-13 and failed. Running out warns, naming
+    each task short and the setting to raise; with enough templates nothing is said."""
+    episodes = torch.arange(6) // 3  # 2 demos, 3 distinct key frames each
+    keyframes = torch.tensor([10, 20, 30]).repeat(2)
+
+    def part(x):
+        offsets = torch.stack([torch.tensor([x, 0.05 * i, 0.1]) for i in range(3)]).repeat(2, 1)
+        return _seed_part(offsets, episodes=episodes, keyframes=keyframes)
+
+    small = KeyPoseHead(width=32, prototypes=8)  # a session's share: 4, for 2 tasks x 3 key frames
+    with pytest.warns(UserWarning, match=r"Push 2 of 3, Pull 2 of 3.*keypose_prototypes"):
+        small.fit_targets([part(0.0), part(0.3)], names=["Push", "Pull"])
+    assert small.template_used.sum() == 4
+    large = KeyPoseHead(width=32, prototypes=16)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        large.fit_targets([part(0.0), part(0.3)], names=["Push", "Pull"])
+    assert large.template_used.sum() == 6
 
 
 def test_a_template_closes_the_gripper_with_its_demos_command():

@@ -163,7 +163,7 @@ def fit_normalization(policy: nn.Module, partition, encoder=None, actions: bool 
     if actions:
         head.fit_action_normalization(torch.cat([td["action"] for td in parts]))
     if seed_templates and isinstance(head, KeyPoseHead):  # templates at the (new tasks') key poses the seeded ones miss
-        head.fit_targets(parts)
+        head.fit_targets(parts, names=list(partition.task_names))
 
 
 def sampler_generators(source) -> list[torch.Generator]:

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -289,7 +290,7 @@ class KeyPoseHead(ChunkHead):
         """Nothing to normalise: key poses are metres and rotations in the observation's frames."""
 
     @torch.no_grad()
-    def fit_targets(self, parts: list[TensorDictBase]) -> None:
+    def fit_targets(self, parts: list[TensorDictBase], names: list[str] | None = None) -> None:
         """Start templates where the demos' key poses are (``parts``: training samples with
         ``observation`` and ``action_chunk [N, K, 8]``, one TensorDict per task): whole
         templates, a key pose's offset from its nearest object or goal position with its
@@ -298,11 +299,15 @@ class KeyPoseHead(ChunkHead):
         loss has no gradient half a turn away, so a template must not start at the identity
         when the gripper points down). Called again in a later session, it seeds free
         templates for the new tasks' key poses that the seeded ones do not cover, and leaves
-        the others as they are. Deterministic."""
-        self._seed_templates(parts)
+        the others as they are. Deterministic. Where the session's share of free templates
+        runs out before a task (``names``: one per part) has one per key frame of its demos, a
+        warning names the tasks left short and ``policy.keypose_prototypes``: a key pose with
+        no template of its own is reached only as well as another phase's template fits it."""
+        self._seed_templates(parts, names=names)
 
     @torch.no_grad()
-    def _seed_templates(self, parts: list[TensorDictBase], tolerance: float = 1.0) -> list[int]:
+    def _seed_templates(self, parts: list[TensorDictBase], tolerance: float = 1.0,
+                        names: list[str] | None = None) -> list[int]:
         """Seed free templates at the key poses of ``parts`` that no seeded template covers
         (``keypose_errors`` above ``tolerance``: 1 = 1 cm or about 0.5 rad; or the other
         gripper command), each at the uncovered key pose that covers the most others of its
@@ -389,14 +394,19 @@ class KeyPoseHead(ChunkHead):
             gap = fit(templates[used], self.proto_gripper[used] > 0, everything,
                       torch.zeros(len(used), dtype=torch.bool, device=masks.device)).min(0).values
         seeded, turn, count = [], 0, dict.fromkeys(budget, 0)
-        for slot in free[: max(1, len(free) // 2)]:
+        share = free[: max(1, len(free) // 2)]
+
+        def open_parts():  # tasks with key poses no template covers and budget left
             # a task seeds at most one template per key frame of its demos: a task whose key
             # poses vary beyond the tolerance (a grasp turning with the cube's yaw) would
             # otherwise take a template for each variant and leave none for the others
-            open_parts = [p for p in owner[gap > tolerance].unique().tolist() if count[p] < budget[p]]
-            if not open_parts:
+            return [p for p in owner[gap > tolerance].unique().tolist() if count[p] < budget[p]]
+
+        for slot in share:
+            waiting = open_parts()
+            if not waiting:
                 break
-            part = min((p for p in open_parts if p >= turn), default=open_parts[0])
+            part = min((p for p in waiting if p >= turn), default=waiting[0])
             turn = part + 1
             # the uncovered key pose that covers the most others of its task (a phase's
             # centre, not its outlier: the budget is one template per phase), on at most
@@ -423,6 +433,17 @@ class KeyPoseHead(ChunkHead):
             seeded.append(slot)
             count[part] += 1
             gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything, toward[best : best + 1])[0])
+        short = open_parts()
+        if short:
+            label = (lambda p: names[p]) if names is not None else (lambda p: f"part {p}")
+            wanted = {p: f"{budget[p]:.0f}" if math.isfinite(budget[p]) else "more" for p in short}
+            tasks = ", ".join(f"{label(p)} {count[p]} of {wanted[p]}" for p in short)
+            warnings.warn(
+                f"KeyPoseHead: this session's share of the free templates ({len(share)} of "
+                f"{self.prototypes}) ran out before every task had one per key frame of its demos "
+                f"({tasks}); those tasks' other key poses can only take another phase's template. "
+                "Raise policy.keypose_prototypes (a session seeds at most half the free ones).",
+                stacklevel=3)
         return seeded
 
     def _toward_seeds(self, poses: torch.Tensor, layout: FrameLayout, nearest: torch.Tensor,

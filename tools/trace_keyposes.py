@@ -10,7 +10,7 @@ The policy is the recipes' key-pose policy with the settings the file was traine
     python tools/bench_keypose_shots.py --suite envs/mini.yaml --task LiftPegUpright --shots 1 \\
         --shot-seed 0 --object-shift 0.15 --save-policy outputs/trace/peg.pt
     python tools/trace_keyposes.py --suite envs/mini.yaml --task LiftPegUpright \\
-        --policy outputs/trace/peg.pt --object obj_pose --episodes 3
+        --policy outputs/trace/peg.pt --object obj_pose --episodes 3 --decisions
 """
 
 from __future__ import annotations
@@ -40,6 +40,8 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                         help="a recipe setting over the file's own, e.g. policy.keypose_min_move=null")
+    parser.add_argument("--decisions", action="store_true",
+                        help="also the head's most likely frame and template at each query, with their probabilities")
     args = parser.parse_args(argv)
 
     from utils import make_cfg_policy, read_policy_file, saved_policy_config
@@ -71,7 +73,31 @@ def main(argv=None) -> int:
             sent = td.get("action", None)
             print(f"  tcp {_fmt(extra['tcp_pose'])}  {args.object} {_fmt(obj[:3])} "
                   f"x-axis {_fmt(quat_to_matrix(obj[3:7])[:, 0])}  -> {'-' if sent is None else _fmt(sent)}")
+            if args.decisions and sent is not None:
+                print(f"      {_decision(policy, td)}")
     return 0
+
+
+def _decision(policy, td) -> str:
+    """The head's most likely frame (by name) and template for the first key pose, each with
+    its probability, as the policy's distribution gives them at this query."""
+    from tensordict.nn import TensorDictSequential
+
+    from topic_rl.modules.keypose_head import frame_layout, toward_pairs
+
+    head = policy.module[-1].module
+    with torch.no_grad():
+        out = TensorDictSequential(*list(policy.module)[:-1])(td.clone(False).unsqueeze(0))
+        dist = head.distribution(out["features", "x"], out["features", "mask"], out["observation"],
+                                 out.get(("obs_tokens", "names"), None))
+    layout = frame_layout(td["observation"], head.max_entry_dim)
+    names = ["world"] + [k[-1] for k in layout.keys]
+    names += [f"{k[-1]} (world axes)" for k, full in zip(layout.keys, layout.full_pose) if full]
+    if head.toward_frames:
+        names += [f"{layout.keys[a][-1]} facing {layout.keys[b][-1]}" for a, b in toward_pairs(layout)]
+    frame_p, offset_p = dist["frame_logp"][0, 0].exp(), dist["offset_logp"][0, 0].exp()
+    f, o = int(frame_p.argmax()), int(offset_p.argmax())
+    return f"frame {names[f]} ({frame_p[f]:.2f}), template {o} ({offset_p[o]:.2f})"
 
 
 if __name__ == "__main__":

@@ -110,3 +110,38 @@ def test_an_object_beside_a_point_set_gets_its_own_shift():
     obj_shift = e["obj_pose"][:, :3] - torch.tensor([-0.2, -0.2, 0.02])
     assert obj_shift.abs().sum() > 0 and shape_shift.abs().sum() > 0
     assert not torch.allclose(shape_shift, obj_shift, atol=1e-4)
+
+
+def _poke_scene(target, n=16):
+    """PokeCube-like samples: a peg held 9 cm ahead of the tcp (fingers closed on it), the cube
+    30 cm away, and the next key pose at ``target``."""
+    quat = torch.tensor([1.0, 0, 0, 0])
+    tcp, peg, cube = torch.tensor([0.0, 0, 0.08]), torch.tensor([0.09, 0, 0.08]), torch.tensor([0.3, 0.15, 0.02])
+    extra = {"tcp_pose": torch.cat([tcp, quat]).expand(n, 7), "peg_pose": torch.cat([peg, quat]).expand(n, 7),
+             "cube_pose": torch.cat([cube, quat]).expand(n, 7)}
+    qpos = torch.zeros(n, 9)
+    qpos[:, -2:] = 0.0125  # closed on the 2.5 cm peg
+    chunk = torch.cat([target, quat, -torch.ones(1)]).expand(n, 1, 8)
+    return TensorDict({"observation": {"extra": extra, "agent": {"qpos": qpos}}, "action_chunk": chunk}, [n])
+
+
+def test_the_held_tool_stays_in_the_hand_and_a_sideways_carry_moves_with_the_cube():
+    """The object in the fingers (by the joint state, however far its frame lies from the
+    tcp) stays with the tcp; a sideways carry is the cube's, and moves with it; a lift is the
+    tcp's and does not move. The key-pose head's seeding picks the same frames."""
+    from topic_rl.modules.keypose_head import KeyPoseHead
+
+    carry, lift = torch.tensor([0.04, 0.15, 0.09]), torch.tensor([0.005, 0, 0.15])
+    for target, frame in ((carry, "cube_pose"), (lift, "tcp_pose")):
+        td = _poke_scene(target)
+        before = td.clone()
+        shift_objects(td, 0.1, generator=torch.Generator().manual_seed(0))
+        assert torch.equal(_pos(td, "peg_pose"), _pos(before, "peg_pose"))
+        moved_cube = _pos(td, "cube_pose") - _pos(before, "cube_pose")
+        moved_target = td["action_chunk"][:, 0, :3] - before["action_chunk"][:, 0, :3]
+        assert moved_cube.abs().sum() > 0
+        assert torch.allclose(moved_target, moved_cube if frame == "cube_pose" else torch.zeros(3))
+        head = KeyPoseHead(width=32, prototypes=4)
+        head.fit_targets([before[:1]])
+        slot = int(head.template_used.nonzero()[0])
+        assert torch.allclose(head.proto_pos[slot], target - _pos(before, frame)[0], atol=1e-6)

@@ -74,6 +74,7 @@ FRAME_PRIOR_PENALTY = 0.2  # m: the world's and the tcp's extra distance in the 
 KEYPOSE_DIM = 8
 TOWARD_MIN_OFFSET = 0.02  # m: a key pose this close to a frame's vertical axis is seeded in no toward frame there
 SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float error) is that object
+LIFT_RADIUS = 0.02  # m: a key pose sent holding something this close to the tcp in the table's plane lifts or lowers it
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
 QPOS = ("agent", "qpos")
 TEMPLATES = ("all", "seeded")
@@ -102,6 +103,29 @@ def is_point_set(key: tuple[str, ...], numel: int) -> bool:
 
 
 @functools.lru_cache(maxsize=256)
+def tcp_frame_cost(targets: torch.Tensor, tcp: torch.Tensor, holding: torch.Tensor | None) -> torch.Tensor:
+    """``[*B, K]``: the tcp frame's extra distance (m) in the nearest-frame rule by which the
+    seeding and the object shift (:func:`~topic_rl.objectives.keypose.shift_objects`) decide
+    which frame a key pose ``targets [*B, K, 3]`` is defined in: ``FRAME_PRIOR_PENALTY``
+    (the tcp is always near the pose it just reached), and none for a key pose that lifts
+    or lowers what the fingers hold (``holding [*B]``; within ``LIFT_RADIUS`` of the tcp
+    ``[*B, 3]`` in the table's plane). StackCube's lift is the hand's, not an offset from
+    the other cube; PokeCube's carry of the peg, 10-16 cm sideways, goes behind the cube
+    wherever the cube is, and is the cube's.
+
+    Example:
+        >>> tcp = torch.tensor([[0.0, 0, 0.1]])
+        >>> targets = torch.tensor([[[0.0, 0.01, 0.2], [0.15, 0, 0.1]]])  # a lift, a carry
+        >>> tcp_frame_cost(targets, tcp, torch.tensor([True])).tolist()
+        [[0.0, 0.20000000298023224]]
+    """
+    cost = torch.full(targets.shape[:-1], FRAME_PRIOR_PENALTY, dtype=targets.dtype, device=targets.device)
+    if holding is None:
+        return cost
+    lift = (targets[..., :2] - tcp[..., None, :2]).norm(dim=-1) < LIFT_RADIUS
+    return cost.masked_fill(lift & holding[..., None], 0.0)
+
+
 def point_code(index: int, width: int) -> torch.Tensor:
     """A fixed code ``[width]`` told apart by a point's index in its set: added to the pointer
     key of that point's frame (the points share one entry, so one name token). Fixed rather
@@ -327,22 +351,23 @@ class KeyPoseHead(ChunkHead):
                 targets = self._held_targets(td["observation"], layout, targets.reshape(-1, k, targets.shape[-1]))
                 targets = targets.reshape(-1, targets.shape[-1])
             poses = _frame_poses(td["observation"], layout)  # [N, F, 7]
-            # the nearest frame, the tcp FRAME_PRIOR_PENALTY metres farther (as in the loss's
-            # prior); with ``held_frames=False`` the object in the fingers is none, and while
-            # one is held the tcp, which it moves with, is as near as it is (StackCube's lift
-            # is the tcp's, not an offset from the other cube that varies with the layout)
-            cost = poses.new_zeros(poses.shape[:2])
+            # the nearest frame, the tcp farther by ``tcp_frame_cost`` (the object shift's
+            # rule too, so that a template is seeded in the frame its target moves with in
+            # training); with ``held_frames=False`` the object in the fingers is none
+            cost = poses.new_zeros(poses.shape[0], k, poses.shape[1])
             if TCP_FRAME in layout.keys:
                 tcp_i = layout.keys.index(TCP_FRAME)
-                cost[:, tcp_i] = FRAME_PRIOR_PENALTY
                 qpos = td["observation"].get(QPOS) if QPOS in td["observation"].keys(include_nested=True) else None
                 held = self._held_reference(poses, layout, tcp_i, qpos)
+                holding = None
                 if held is not None:
                     held = held[:, 1 : 1 + len(layout.keys)]
-                    cost[:, tcp_i] = torch.where(held.any(-1), 0.0, FRAME_PRIOR_PENALTY)
-                    cost = cost.masked_fill(held, float("inf"))
+                    holding = held.any(-1)
+                    cost = cost.masked_fill(held.unsqueeze(1), float("inf"))
+                cost[..., tcp_i] = tcp_frame_cost(targets.view(-1, k, targets.shape[-1])[..., :3],
+                                                  poses[:, tcp_i, :3], holding)
             frames = poses[..., :3].unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(layout.keys), 3)
-            cost = cost.unsqueeze(1).expand(-1, k, -1).reshape(-1, len(layout.keys))
+            cost = cost.reshape(-1, len(layout.keys))
             rel = targets[:, None, :3] - frames  # [N*K, F, 3]: offsets with the world's axes
             nearest = (rel.norm(dim=-1) + cost).argmin(-1)
             seeds = torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1)[:, None]

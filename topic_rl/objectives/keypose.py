@@ -44,13 +44,16 @@ from torchrl.objectives import LossModule
 
 from topic_rl.modules.keypose_head import (
     FRAME_PRIOR_PENALTY,
+    QPOS,
     KeyPoseHead,
     is_frame_entry,
     is_point_set,
     joint_logp,
     keypose_errors,
+    tcp_frame_cost,
 )
 from topic_rl.modules.policy import split_at_head
+from topic_rl.poses import nearest_held
 
 ACTION_KEY = "action_chunk"
 PAD_KEY = "action_is_pad"
@@ -167,11 +170,15 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
     """Move each sample's objects apart from each other: every group of frame entries (entries
     within ``radius`` of each other are one group, e.g. a goal and the receptacle it is
     defined on) gets its own random shift on the table (x, y up to ``scale`` metres), and each
-    key-pose target moves with the group of its nearest entry, so (observation, next key pose)
-    stays a pair a demo could hold. A group stays where it is when it is near the tcp (held,
-    or about to be grasped) or near a target that is not its own (a cube that the held cube
-    is released onto). ``<a>_to_<b>_pos`` entries are recomputed from the moved positions;
-    entries are replaced, not written into.
+    key-pose target moves with the group of its frame, so (observation, next key pose) stays
+    a pair a demo could hold. A target's frame is chosen as the key-pose head's seeding
+    chooses it: the nearest entry, not the object in the fingers (the agent's ``qpos`` says
+    which, :func:`~topic_rl.poses.nearest_held`), or the tcp, farther by
+    :func:`~topic_rl.modules.keypose_head.tcp_frame_cost`; a target in the tcp's frame does
+    not move. A group stays where it is when it is near the tcp (about to be grasped), holds
+    the object in the fingers, or is near a target that is not its own (a cube that the held
+    cube is released onto). ``<a>_to_<b>_pos`` entries are recomputed from the moved
+    positions; entries are replaced, not written into.
 
     Example:
         >>> from tensordict import TensorDict
@@ -217,11 +224,23 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
     # a group's shift is its first member's (one shift per group)
     first = group.float().argmax(-1)  # [*B, E]: lowest index in each entry's group
     shift = torch.gather(shift, -2, first[..., None].expand(*first.shape, 3))
+    # the object in the fingers (a full pose: the head's rule) and every entry of its group
+    in_hand, holding = torch.zeros_like(pos[..., 0], dtype=torch.bool), None
+    full = [i for i, (k, j) in enumerate(keys) if j < 0 and obs.get(k).shape[-1] == 7]
+    if full and QPOS in obs.keys(include_nested=True):
+        holding, which = nearest_held(pos[..., full, :], tcp, obs.get(QPOS))  # [*B]
+        index = torch.tensor(full, device=pos.device)[which]
+        in_hand = torch.gather(group, -1, index[..., None, None].expand(*index.shape, len(keys), 1))[..., 0]
+        in_hand = in_hand & holding[..., None]
     to_target = (target[..., :, None, :3] - pos[..., None, :, :]).norm(dim=-1)  # [*B, K, E]
-    anchor = to_target.argmin(-1)  # [*B, K]
+    to_frame = to_target.masked_fill(in_hand[..., None, :], float("inf"))
+    to_tcp = (target[..., :3] - tcp[..., None, :]).norm(dim=-1) + tcp_frame_cost(target[..., :3], tcp, holding)
+    by_tcp = to_tcp < to_frame.min(-1).values  # [*B, K]: the target moves with the tcp: not at all
+    anchor = to_frame.argmin(-1)  # [*B, K]
     anchored = torch.gather(group, -2, anchor[..., None].expand(*anchor.shape, len(keys)))  # [*B, K, E]
+    anchored = anchored & ~by_tcp[..., None]
     blocked = ((to_target < radius) & ~anchored).any(-2)
-    held = ((pos - tcp[..., None, :]).norm(dim=-1) < radius)
+    held = ((pos - tcp[..., None, :]).norm(dim=-1) < radius) | in_hand
     stays = torch.einsum("...ij,...j->...i", group.float(), (held | blocked).float()) > 0
     shift = shift * (~stays)[..., None].to(shift.dtype)
     obs = obs.clone(False)
@@ -255,4 +274,5 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
                     obs.set(key, vec.reshape(old.shape).to(old.dtype))
     td.set("observation", obs)
     target_shift = torch.gather(shift, -2, anchor[..., None].expand(*anchor.shape, 3))  # [*B, K, 3]
+    target_shift = target_shift * (~by_tcp)[..., None].to(target_shift.dtype)
     td.set(ACTION_KEY, torch.cat([target[..., :3] + target_shift.to(target.dtype), target[..., 3:]], -1))

@@ -102,7 +102,6 @@ def is_point_set(key: tuple[str, ...], numel: int) -> bool:
     return name == "vertices" or name.endswith(("_vertices", "_points"))
 
 
-@functools.lru_cache(maxsize=256)
 def tcp_frame_cost(targets: torch.Tensor, tcp: torch.Tensor, holding: torch.Tensor | None) -> torch.Tensor:
     """``[*B, K]``: the tcp frame's extra distance (m) in the nearest-frame rule by which the
     seeding and the object shift (:func:`~topic_rl.objectives.keypose.shift_objects`) decide
@@ -126,6 +125,7 @@ def tcp_frame_cost(targets: torch.Tensor, tcp: torch.Tensor, holding: torch.Tens
     return cost.masked_fill(lift & holding[..., None], 0.0)
 
 
+@functools.lru_cache(maxsize=256)
 def point_code(index: int, width: int) -> torch.Tensor:
     """A fixed code ``[width]`` told apart by a point's index in its set: added to the pointer
     key of that point's frame (the points share one entry, so one name token). Fixed rather

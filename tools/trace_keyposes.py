@@ -91,7 +91,7 @@ def _decision(policy, td) -> str:
         dist = head.distribution(out["features", "x"], out["features", "mask"], out["observation"],
                                  out.get(("obs_tokens", "names"), None))
     layout = frame_layout(td["observation"], head.max_entry_dim)
-    names = ["world"] + [k[-1] for k in layout.keys]
+    names = ["world"] + [k[-1] + (f"[{j}]" if j >= 0 else "") for k, j in zip(layout.keys, layout.point)]
     names += [f"{k[-1]} (world axes)" for k, full in zip(layout.keys, layout.full_pose) if full]
     if head.toward_frames:
         names += [f"{layout.keys[a][-1]} facing {layout.keys[b][-1]}" for a, b in toward_pairs(layout)]

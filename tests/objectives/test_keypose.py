@@ -77,22 +77,43 @@ def test_entries_near_each_other_move_as_one():
     assert (e["receptacle_pose"][:, :2] != torch.tensor([0.2, 0])).any()
 
 
-def test_a_point_set_moves_as_one_shape_with_its_relative_vectors():
-    """A drawn triangle's corners (DrawTriangle's extra/vertices) keep their form."""
+def _triangle(tcp, target, n):
+    """DrawTriangle-like samples: the stick at ``tcp``, the corners, the next key pose."""
     quat = torch.tensor([0.0, 1.0, 0, 0])
-    tcp = torch.tensor([0.0, 0.0, 0.12])
     verts = torch.tensor([[0.1, 0.0, 0.02], [0.3, 0.0, 0.02], [0.2, 0.2, 0.02]])
-    extra = {"tcp_pose": torch.cat([tcp, quat]).expand(6, 7), "vertices": verts.flatten().expand(6, 9),
-             "tcp_to_verts_pos": (verts - tcp).flatten().expand(6, 9)}
-    chunk = torch.cat([verts[0] + torch.tensor([0, 0, 0.05]), quat, torch.ones(1)]).expand(6, 1, 8)
-    td = TensorDict({"observation": {"extra": extra}, "action_chunk": chunk}, [6])
+    extra = {"tcp_pose": torch.cat([tcp, quat]).expand(n, 7), "vertices": verts.flatten().expand(n, 9),
+             "tcp_to_verts_pos": (verts - tcp).flatten().expand(n, 9)}
+    chunk = torch.cat([target, quat, torch.ones(1)]).expand(n, 1, 8)
+    return TensorDict({"observation": {"extra": extra}, "action_chunk": chunk}, [n]), verts
+
+
+def test_a_point_set_moves_and_turns_as_one_shape_with_its_relative_vectors():
+    """A drawn triangle's corners (DrawTriangle's extra/vertices) keep their form, turned about
+    the vertical as ManiSkill turns the shape; a key pose above a corner moves with it."""
+    tcp = torch.tensor([0.0, 0.0, 0.12])
+    td, verts = _triangle(tcp, torch.tensor([0.1, 0.0, 0.07]), 6)
+    chunk = td["action_chunk"].clone()
     shift_objects(td, 0.1, generator=torch.Generator().manual_seed(0))
     e = td["observation", "extra"]
-    moved = e["vertices"].reshape(6, 3, 3) - verts
-    assert moved.abs().sum() > 0
-    assert torch.allclose(moved, moved[:, :1].expand(6, 3, 3), atol=1e-6)  # one shift for the shape
+    new = e["vertices"].reshape(6, 3, 3)
+    moved = new - verts
+    assert (moved[..., 2] == 0).all() and moved.abs().sum() > 0
+    assert not torch.allclose(moved, moved[:, :1].expand(6, 3, 3), atol=1e-3)  # turned, not only shifted
+    sides = (new[:, :, None] - new[:, None]).norm(dim=-1)
+    assert torch.allclose(sides, (verts[:, None] - verts[None]).norm(dim=-1).expand(6, 3, 3), atol=1e-6)
     assert torch.allclose(td["action_chunk"][:, 0, :3] - chunk[:, 0, :3], moved[:, 0], atol=1e-6)
-    assert torch.allclose(e["tcp_to_verts_pos"], (e["vertices"].reshape(6, 3, 3) - tcp).reshape(6, 9), atol=1e-6)
+    assert torch.allclose(e["tcp_to_verts_pos"], (new - tcp).reshape(6, 9), atol=1e-6)
+
+
+def test_the_corner_under_the_stick_stays_there_while_its_shape_turns():
+    """Drawing from corner 0 to corner 1: the shape turns on the corner the tcp touches, so the
+    phase ("at corner 0, go to corner 1") is seen at every turn of the shape."""
+    td, verts = _triangle(torch.tensor([0.1, 0.0, 0.022]), torch.tensor([0.3, 0.0, 0.022]), 8)
+    shift_objects(td, 0.1, generator=torch.Generator().manual_seed(0))
+    new = td["observation", "extra", "vertices"].reshape(8, 3, 3)
+    assert torch.allclose(new[:, 0], verts[0].expand(8, 3), atol=1e-6)
+    assert (new[:, 1] - verts[1]).norm(dim=-1).max() > 0.05
+    assert torch.allclose(td["action_chunk"][:, 0, :3], new[:, 1] + torch.tensor([0, 0, 0.002]), atol=1e-6)
 
 
 def test_an_object_beside_a_point_set_gets_its_own_shift():

@@ -35,6 +35,7 @@ Example:
 from __future__ import annotations
 
 import functools
+import math
 
 import torch
 import torch.nn.functional as F
@@ -165,6 +166,28 @@ def _same_point_set(keys: tuple[tuple[tuple[str, ...], int], ...]) -> torch.Tens
     return torch.tensor([[a == b and i >= 0 for b, i in keys] for a, _ in keys])
 
 
+def _turn_point_sets(pos: torch.Tensor, tcp: torch.Tensor, keys: list, generator=None) -> torch.Tensor:
+    """``[*B, E, 3]``: how far each point of a point set moves when its shape turns about the
+    vertical by a random angle (uniform in a full turn), pivoting on its point nearest the tcp
+    (a point the tcp touches stays under it); 0 for every other entry. ManiSkill's drawing
+    tasks turn their shape at random, and one demo shows one turn of it."""
+    turn = torch.zeros_like(pos)
+    sets: dict = {}
+    for i, (key, j) in enumerate(keys):
+        if j >= 0:
+            sets.setdefault(key, []).append(i)
+    for idx in sets.values():
+        pts = pos[..., idx, :]  # [*B, n, 3]
+        pivot = torch.gather(pts, -2, (pts - tcp[..., None, :]).norm(dim=-1).argmin(-1)[..., None, None]
+                             .expand(*pts.shape[:-2], 1, 3))
+        d = pts - pivot
+        angle = (torch.rand(*pts.shape[:-2], 1, generator=generator) * 2 - 1) * math.pi
+        cos, sin = angle.cos().to(d.dtype), angle.sin().to(d.dtype)
+        turned = torch.stack([cos * d[..., 0] - sin * d[..., 1], sin * d[..., 0] + cos * d[..., 1], d[..., 2]], -1)
+        turn[..., idx, :] = turned - d
+    return turn
+
+
 def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
                   generator: torch.Generator | None = None) -> None:
     """Move each sample's objects apart from each other: every group of frame entries (entries
@@ -175,7 +198,9 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
     chooses it: the nearest entry, not the object in the fingers (the agent's ``qpos`` says
     which, :func:`~topic_rl.poses.nearest_held`), or the tcp, farther by
     :func:`~topic_rl.modules.keypose_head.tcp_frame_cost`; a target in the tcp's frame does
-    not move. A group stays where it is when it is near the tcp (about to be grasped), holds
+    not move. A point set (a drawn shape's corners) also turns about the vertical, by a random
+    angle, on its point nearest the tcp, and a target at one of its points moves with that
+    point. A group stays where it is when it is near the tcp (about to be grasped), holds
     the object in the fingers, or is near a target that is not its own (a cube that the held
     cube is released onto). ``<a>_to_<b>_pos`` entries are recomputed from the moved
     positions; entries are replaced, not written into.
@@ -242,7 +267,7 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
     blocked = ((to_target < radius) & ~anchored).any(-2)
     held = ((pos - tcp[..., None, :]).norm(dim=-1) < radius) | in_hand
     stays = torch.einsum("...ij,...j->...i", group.float(), (held | blocked).float()) > 0
-    shift = shift * (~stays)[..., None].to(shift.dtype)
+    shift = shift * (~stays)[..., None].to(shift.dtype) + _turn_point_sets(pos, tcp, keys, generator)
     obs = obs.clone(False)
     moved, points = {}, {}
     for i, (key, j) in enumerate(keys):

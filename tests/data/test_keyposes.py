@@ -83,12 +83,6 @@ def test_keypose_targets_point_each_step_at_its_next_keyframe(tiny_suite, demo_c
     assert torch.allclose(chunk[1, 0, :7], tcp[38]) and torch.allclose(chunk[37, 0, :7], tcp[38])
     assert torch.allclose(chunk[38, 0, :7], td["next", "observation", "extra", "tcp_pose"][n0 - 1])
     assert not pad[0].any() and pad[n0 - 1, 1] and not pad[n0 - 1, 0]
-    # the key pose reached last, from where its motion began: none before the stop at 38 (the
-    # gripper closed at 0 where it was), then from the start to the stop
-    reached = td["keypose_reached"]
-    assert reached.shape == (len(td), 2, 3) and reached[:38].isnan().all()
-    assert torch.allclose(reached[38, 0], tcp[0, :3]) and torch.allclose(reached[38, 1], tcp[38, :3])
-    assert torch.equal(reached[n0 - 1], reached[38])
     # only the observations a policy is queried from: the start and each arrival (+ 6 steps)
     kept = add_keypose_targets(TensorDict({k: demos.get(k) for k in demos.keys()}, demos.batch_size),
                                samples="arrivals")

@@ -166,31 +166,3 @@ def test_the_held_tool_stays_in_the_hand_and_a_sideways_carry_moves_with_the_cub
         head.fit_targets([before[:1]])
         slot = int(head.template_used.nonzero()[0])
         assert torch.allclose(head.proto_pos[slot], target - _pos(before, frame)[0], atol=1e-6)
-
-
-def test_the_object_the_tcp_was_sent_to_stays_after_the_carry():
-    """After PokeCube's carry (a key pose in the cube's frame, sent holding the peg) the peg's
-    head is at the cube, 27 cm from the tcp: the phase (lower, then push) is read from that,
-    so the cube stays; after a lift (the tcp's own frame) it moves as before."""
-    lower = torch.tensor([0.0, 0, 0.03])
-    sent = {  # where the motion to the key pose reached last began, and that key pose
-        "carry": torch.tensor([[0.04, -0.09, 0.08], [0.0, 0, 0.08]]),
-        "lift": torch.tensor([[0.0, 0, 0.03], [0.0, 0, 0.08]]),
-    }
-    for name, reached in sent.items():
-        td = _poke_scene(lower)
-        td["observation", "extra", "cube_pose"] = torch.cat(
-            [torch.tensor([0.27, 0, 0.02]), torch.tensor([1.0, 0, 0, 0])]).expand(16, 7)
-        td["keypose_reached"] = reached.expand(16, 2, 3)
-        before = td.clone()
-        shift_objects(td, 0.1, generator=torch.Generator().manual_seed(0))
-        moved = (_pos(td, "cube_pose") - _pos(before, "cube_pose")).norm(dim=-1)
-        assert (moved == 0).all() if name == "carry" else (moved > 0).all()
-        assert torch.equal(td["action_chunk"], before["action_chunk"])  # the lowering is the tcp's
-    # nothing reached yet (NaN): the shift as without the entry
-    td = _poke_scene(lower)
-    td["keypose_reached"] = torch.full((16, 2, 3), float("nan"))
-    plain = _poke_scene(lower)
-    shift_objects(td, 0.1, generator=torch.Generator().manual_seed(0))
-    shift_objects(plain, 0.1, generator=torch.Generator().manual_seed(0))
-    assert torch.equal(_pos(td, "cube_pose"), _pos(plain, "cube_pose"))

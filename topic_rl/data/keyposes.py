@@ -47,7 +47,6 @@ RULES = ("peract", "path_error")
 TCP_KEY = ("observation", "extra", "tcp_pose")
 QVEL_KEY = ("observation", "agent", "qvel")
 GRIPPER_OPEN = 1.0  # the Panda's gripper command after a reset
-REACHED_KEY = "keypose_reached"  # [N, 2, 3]: add_keypose_targets
 GRIPPER_INDEX = 6  # pd_ee_delta_pose: position 3, rotation 3, then the gripper (if the robot has one)
 
 
@@ -233,23 +232,17 @@ def add_keypose_targets(td: TensorDictBase, horizon: int = 1, cfg: KeyframeConfi
     steps on the way to a key pose, whose targets flip from one key pose to the next a
     millimetre apart, are left out (what training uses: :class:`~topic_rl.data.buffers.ActionTargets`).
     ``"all"`` keeps every transition (each one's next key poses, for inspection).
-
-    ``keypose_reached`` ``[N, 2, 3]``: where the motion to the key pose reached last began
-    (the tcp position at the key frame before it, or at the episode's start) and that key
-    pose's position; NaN before the first key frame and after one at the start. The object shift reads which frame the
-    tcp was sent to from it (:func:`~topic_rl.objectives.keypose.shift_objects`).
     """
     if horizon < 1:
         raise ValueError(f"key-pose horizon must be >= 1, got {horizon}")
     if samples not in SAMPLES:
         raise ValueError(f"key-pose samples must be one of {SAMPLES}, got {samples!r}")
     starts, lengths = episode_bounds(td)
-    chunks, pads, nexts, keep, reached = [], [], [], [], []
+    chunks, pads, nexts, keep = [], [], [], []
     for start, length in zip(starts.tolist(), lengths.tolist()):
         ep = td[start : start + length]
         frames, poses = episode_keyposes(ep, cfg)
         frames_t = torch.tensor(frames)
-        tcp = _episode_arrays(ep)[0][:, :3]
         # transition j (observation j) targets the first key frame after j; a key frame at 0
         # (the gripper closed at once) is the first observation's own target
         first = torch.searchsorted(frames_t, torch.arange(length), right=True)  # [length]
@@ -260,14 +253,6 @@ def add_keypose_targets(td: TensorDictBase, horizon: int = 1, cfg: KeyframeConfi
         idx = idx.clamp(max=len(frames) - 1)
         chunks.append(poses[idx])
         nexts.append(frames_t[first.clamp(max=len(frames) - 1)])
-        # the key pose reached last (first - 1) and where the motion to it began (the key
-        # frame before it, or the first observation); none before the first key frame, nor
-        # for a key frame at the start (a gripper closed where it was: no motion)
-        last = first - 1
-        began = torch.where(last >= 1, frames_t[(last - 1).clamp(min=0)], torch.zeros_like(last))
-        pair = torch.stack([tcp[began], poses[last.clamp(min=0), :3]], 1)  # [length, 2, 3]
-        none = (last < 0) | (frames_t[last.clamp(min=0)] == began)
-        reached.append(pair.masked_fill(none[:, None, None], float("nan")))
         arrive = torch.zeros(length, dtype=torch.bool)
         for f in [0, *frames]:
             arrive[f : f + window + 1] = True
@@ -275,7 +260,6 @@ def add_keypose_targets(td: TensorDictBase, horizon: int = 1, cfg: KeyframeConfi
     td["action_chunk"] = torch.cat(chunks)
     td["action_is_pad"] = torch.cat(pads)
     td["keyframe"] = torch.cat(nexts)
-    td[REACHED_KEY] = torch.cat(reached)
     if samples == "arrivals":
         td = td[torch.cat(keep)]
     return td

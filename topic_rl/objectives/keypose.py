@@ -43,7 +43,6 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.objectives import LossModule
 
-from topic_rl.data.keyposes import REACHED_KEY
 from topic_rl.modules.keypose_head import (
     FRAME_PRIOR_PENALTY,
     QPOS,
@@ -148,8 +147,6 @@ def translate_scene(td: TensorDictBase, scale: float, generator: torch.Generator
     td.set("observation", obs)
     target = td.get(ACTION_KEY)
     td.set(ACTION_KEY, torch.cat([target[..., :3] + shift.unsqueeze(-2), target[..., 3:]], -1))
-    if REACHED_KEY in td.keys():
-        td.set(REACHED_KEY, td.get(REACHED_KEY) + shift.unsqueeze(-2).to(td.get(REACHED_KEY).dtype))
 
 
 def _moved_name(moved: dict, name: str) -> str | None:
@@ -191,20 +188,6 @@ def _turn_point_sets(pos: torch.Tensor, tcp: torch.Tensor, keys: list, generator
     return turn
 
 
-def _sent_to(reached: torch.Tensor, pos: torch.Tensor, group: torch.Tensor, in_hand: torch.Tensor,
-             holding: torch.Tensor | None) -> torch.Tensor:
-    """``[*B, E]``: the group of the frame the key pose reached last was defined in, by the
-    seeding's rule (``reached [*B, 2, 3]``: where that motion began and ended,
-    :data:`~topic_rl.data.keyposes.REACHED_KEY`); none where the tcp's own frame was nearer."""
-    began, end = reached[..., 0, :].to(pos.dtype), reached[..., 1, :].to(pos.dtype)
-    to_entry = (end[..., None, :] - pos).norm(dim=-1).masked_fill(in_hand, float("inf"))  # [*B, E]
-    to_tcp = (end - began).norm(dim=-1) + tcp_frame_cost(end[..., None, :], began, holding)[..., 0]
-    nearest = to_entry.argmin(-1)
-    sent = to_entry.min(-1).values < to_tcp  # False where nothing was reached yet (NaN)
-    rows = torch.gather(group, -2, nearest[..., None, None].expand(*nearest.shape, 1, group.shape[-1]))
-    return rows[..., 0, :] & sent[..., None]
-
-
 def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
                   generator: torch.Generator | None = None) -> None:
     """Move each sample's objects apart from each other: every group of frame entries (entries
@@ -215,10 +198,7 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
     chooses it: the nearest entry, not the object in the fingers (the agent's ``qpos`` says
     which, :func:`~topic_rl.poses.nearest_held`), or the tcp, farther by
     :func:`~topic_rl.modules.keypose_head.tcp_frame_cost`; a target in the tcp's frame does
-    not move. A group also stays where the key pose the tcp reached last was defined in it
-    (``keypose_reached``, by the same rule): PokeCube's carry leaves the held peg's head at the
-    cube, 27 cm from the tcp, and what comes next (lower, then push) is read from that. A
-    point set (a drawn shape's corners) also turns about the vertical, by a random
+    not move. A point set (a drawn shape's corners) also turns about the vertical, by a random
     angle, on its point nearest the tcp, and a target at one of its points moves with that
     point. A group stays where it is when it is near the tcp (about to be grasped), holds
     the object in the fingers, or is near a target that is not its own (a cube that the held
@@ -286,10 +266,7 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
     anchored = anchored & ~by_tcp[..., None]
     blocked = ((to_target < radius) & ~anchored).any(-2)
     held = ((pos - tcp[..., None, :]).norm(dim=-1) < radius) | in_hand
-    keep = held | blocked
-    if REACHED_KEY in td.keys():
-        keep = keep | _sent_to(td.get(REACHED_KEY), pos, group, in_hand, holding)
-    stays = torch.einsum("...ij,...j->...i", group.float(), keep.float()) > 0
+    stays = torch.einsum("...ij,...j->...i", group.float(), (held | blocked).float()) > 0
     shift = shift * (~stays)[..., None].to(shift.dtype) + _turn_point_sets(pos, tcp, keys, generator)
     obs = obs.clone(False)
     moved, points = {}, {}

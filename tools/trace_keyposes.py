@@ -95,9 +95,11 @@ def _decision(policy, td) -> str:
     names += [f"{k[-1]} (world axes)" for k, full in zip(layout.keys, layout.full_pose) if full]
     if head.toward_frames:
         names += [f"{layout.keys[a][-1]} facing {layout.keys[b][-1]}" for a, b in toward_pairs(layout)]
-    frame_p, offset_p = dist["frame_logp"][0, 0].exp(), dist["offset_logp"][0, 0].exp()
-    f, o = int(frame_p.argmax()), int(offset_p.argmax())
-    return f"frame {names[f]} ({frame_p[f]:.2f}), template {o} ({offset_p[o]:.2f})"
+    offset_p = dist["offset_logp"][0, 0].exp()
+    o = int(offset_p.argmax())
+    frame_p = dist["frame_logp"][0, 0, :, o].exp()  # given the most likely template
+    f = int(frame_p.argmax())
+    return f"frame {names[f]} ({frame_p[f]:.2f} given the template), template {o} ({offset_p[o]:.2f})"
 
 
 if __name__ == "__main__":

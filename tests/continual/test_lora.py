@@ -8,6 +8,7 @@ from topic_rl.continual.lora import lora_param_count, lora_targets
 from topic_rl.continual.trainer import BCConfig
 from topic_rl.data.buffers import ActionTargets
 from topic_rl.fsail.stream import FSAILStream
+from topic_rl.modules.keypose_head import KEYPOSE_TEMPLATE_PARAMS
 from topic_rl.modules.policy import action_head, make_policy
 from topic_rl.modules.text import FrozenTextEncoder
 
@@ -70,7 +71,7 @@ def test_lora_adapts_the_new_task_and_leaves_every_other_task_bit_identical(tiny
     # parameters per task: the adapters plus the trained templates
     head = action_head(strategy.policy)
     expected = lora_param_count(strategy.policy, strategy.target_modules, 4) + sum(
-        getattr(head, n).numel() for n in ("proto_pos", "proto_rot", "proto_gripper"))
+        getattr(head, n).numel() for n in KEYPOSE_TEMPLATE_PARAMS)
     assert strategy.extras()["adapter_params"] == {"PickCube": expected}
     # a resumed strategy acts the same
     again = _strategy(tiny_suite, encoder, rank=4)

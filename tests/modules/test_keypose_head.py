@@ -11,8 +11,10 @@ from topic_rl.data.buffers import ActionTargets, SessionReplayBuffers, session_d
 from topic_rl.modules.keypose_head import (
     KeyPoseHead,
     frame_layout,
+    frame_marginal,
     held_objects,
     is_frame_entry,
+    joint_logp,
     keypose_errors,
 )
 from topic_rl.modules.policy import make_policy
@@ -197,7 +199,7 @@ def test_min_move_passes_over_a_candidate_that_would_not_move():
     tcp = torch.tensor([[0.1, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0]])
     other = torch.tensor([[0.1, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0]])
     dist = {"candidates": torch.stack([tcp, other], 1).reshape(1, 1, 1, 2, 1, 7),  # [B, K, A, F1, P, 7]
-            "frame_logp": torch.log(torch.tensor([[[0.9, 0.1]]])), "anchor_logp": torch.zeros(1, 1, 1),
+            "frame_logp": torch.log(torch.tensor([[[[0.9], [0.1]]]])), "anchor_logp": torch.zeros(1, 1, 1),
             "offset_logp": torch.zeros(1, 1, 1), "tcp": tcp, "gripper_logit": torch.ones(1)}  # one template
     assert torch.allclose(KeyPoseHead(32, min_move=None).predict(dist)[0, 0, :7], tcp[0])
     moved = KeyPoseHead(32, min_move=(0.005, 0.05)).predict(dist)
@@ -272,6 +274,43 @@ def test_scene_seen_from_the_gripper_translates_the_prediction_exactly(tiny_suit
     assert not torch.allclose(h, h_moved, atol=1e-4)
 
 
+def test_the_frame_choice_is_conditioned_on_the_template():
+    """Two phases asked from the same features (PokeCube's: one template is the cube's, the
+    other the tcp's): each template learns its own frame, which one frame choice shared by
+    every template cannot; a head saved without the templates' frame queries loads with
+    them at zero and chooses as it did."""
+    obs = _obs(batch=2)
+    layout = frame_layout(obs, 32)
+    features = torch.randn(1, 3 + layout.num_tokens, 32).expand(2, -1, -1)
+    mask = torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool)
+    torch.manual_seed(0)
+    head = KeyPoseHead(width=32, prototypes=2, anchors=False, templates="all")
+    with torch.no_grad():
+        head.proto_pos.copy_(torch.tensor([[0.0, 0.0, 0.05], [0.0, 0.0, -0.05]]))
+        head.proto_rot.copy_(torch.tensor([1.0, 0, 0, 0, 1, 0]).expand(2, 6))
+    before = {k: v.clone() for k, v in head.state_dict().items()}
+    start = head.distribution(features, mask, obs)
+    assert torch.allclose(start["frame_logp"][..., 0], start["frame_logp"][..., 1])  # zero: no template's own
+    cand = start["candidates"].detach()  # [B, K, A, F1, P, 7]; frames: world, goal, obj, tcp, obj, tcp (axes)
+    target = torch.stack([cand[0, 0, 0, 2, 0], cand[1, 0, 0, 3, 1]])[:, None]  # obj with 0; tcp with 1
+    opt = torch.optim.Adam(head.parameters(), lr=0.02)
+    for _ in range(200):
+        dist = head.distribution(features, mask, obs)
+        err = keypose_errors(dist["candidates"], target[..., None, None, None, :])
+        loss = -torch.logsumexp((joint_logp(dist) - err).flatten(-3), -1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    p = head.distribution(features, mask, obs)["frame_logp"].exp()[0, 0]  # [F1, P]
+    assert p[[2, 4], 0].sum() > 0.9 and p[3, 1] > 0.9
+    # saved before 2026-12-24: no template_frame; it loads at zero, the same distribution
+    old = {k: v for k, v in before.items() if k != "template_frame"}
+    loaded = KeyPoseHead(width=32, prototypes=2, anchors=False, templates="all")
+    loaded.load_state_dict(old)
+    assert (loaded.template_frame == 0).all()
+    assert torch.allclose(loaded.distribution(features, mask, obs)["frame_logp"], start["frame_logp"])
+
+
 def _drawing_obs(batch=2):
     """A DrawTriangle-like observation: the stick's tcp, the goal's pose, the corners."""
     verts = torch.tensor([0.1, 0.0, 0.02, 0.3, 0.0, 0.02, 0.2, 0.2, 0.02])
@@ -294,7 +333,7 @@ def test_each_point_of_a_point_set_is_a_frame_of_its_own():
     ref = dist["frames"]  # the world, goal, tcp, three corners, then the full poses' axis twins
     assert torch.allclose(ref[0, 3:6, :3], obs["extra", "vertices"][0].reshape(3, 3))
     # one name token, three pointer keys: the point's index tells the corners apart
-    logp = dist["frame_logp"][0, 0, 3:6]
+    logp = dist["frame_logp"][0, 0, 3:6, 0]
     assert len(set(logp.tolist())) == 3
 
 
@@ -306,7 +345,7 @@ def test_a_point_frames_prediction_moves_with_its_point():
         head.template_used[0] = True
     features, mask = torch.randn(1, 8, 32), torch.ones(1, 8, dtype=torch.bool)
     dist = head.distribution(features, mask, obs)
-    corner = 3 + int(dist["frame_logp"][0, 0, 3:6].argmax())
+    corner = 3 + int(dist["frame_logp"][0, 0, 3:6, 0].argmax())
     shifted = obs.clone()
     move = torch.tensor([0.05, -0.03, 0.0])
     verts = shifted["extra", "vertices"].reshape(1, 3, 3)
@@ -464,7 +503,7 @@ def test_the_object_in_the_fingers_is_no_reference_frame():
     # reference frames: the world, goal_pos, obj_pose, tcp_pose, then obj's and tcp's positions
     for held_frames, held_p in ((False, 0.0), (True, None)):
         head = KeyPoseHead(width=32, held_frames=held_frames)
-        p = head.distribution(features, mask, obs)["frame_logp"].exp()[:, 0]  # [B, F1]
+        p = frame_marginal(head.distribution(features, mask, obs))[:, 0]  # [B, F1]
         assert (p[1, [2, 4]] > 0).all()
         assert (p[0, [2, 4]] == held_p).all() if held_p is not None else (p[0, [2, 4]] > 0).all()
     head = KeyPoseHead(width=32, prototypes=4, held_frames=False)
@@ -485,7 +524,7 @@ def test_an_entry_at_the_held_objects_position_is_that_object():
     layout = frame_layout(obs, 32)
     features = torch.randn(2, 3 + layout.num_tokens, 32)
     mask = torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool)
-    p = KeyPoseHead(width=32).distribution(features, mask, obs)["frame_logp"].exp()[:, 0]
+    p = frame_marginal(KeyPoseHead(width=32).distribution(features, mask, obs))[:, 0]
     assert (p[0, [1, 2, 4]] == 0).all() and (p[0, [3, 5]] > 0).all()  # goal_pos and obj out, the tcp in
     assert (p[1, 1:] > 0).all()  # let go: every frame again
 
@@ -527,7 +566,7 @@ def test_a_toward_frame_turns_a_strike_with_the_goals_direction():
     # a held ball faces nothing and is faced by nothing
     obs["agent", "qpos"][:, -2:] = 0.02
     obs["extra", "ball_pose"][:, :3] = obs["extra", "tcp_pose"][:, :3] - torch.tensor([0.0, 0.0, 0.03])
-    p = head.distribution(features, torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool), obs)["frame_logp"].exp()
+    p = frame_marginal(head.distribution(features, torch.ones(2, 3 + layout.num_tokens, dtype=torch.bool), obs))
     assert (p[..., [1, 4, 6, 7]] == 0).all() and (p[..., [2, 3, 5]] > 0).all()
     # without toward frames the same two key poses need a template each
     plain = KeyPoseHead(width=32, prototypes=8, anchors=False)

@@ -10,7 +10,10 @@ of its ``K`` key poses the head chooses:
 
 - a **reference frame** F (pointer: a query from the pooled features against a key from each
   frame's token; a learned key for the world): an observed pose, or its position with the
-  world's axes (``aligned``: a cube's yaw does not turn a push), or the world;
+  world's axes (``aligned``: a cube's yaw does not turn a push), or the world. The choice is
+  conditioned on the template: each template adds its own learned query (``template_frame``,
+  zero at the start), so a phase seeded in the cube's frame can keep to it while another
+  phase of the same query is sent from the tcp's;
 - an **anchor** A, the thing to move: the tcp itself, or an object frame (the object held:
   its in-hand transform ``A^-1 * tcp`` is read from the current observation, so the tcp
   target follows where the object really is in the hand);
@@ -75,7 +78,7 @@ KEYPOSE_DIM = 8
 TOWARD_MIN_OFFSET = 0.02  # m: a key pose this close to a frame's vertical axis is seeded in no toward frame there
 SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float error) is that object
 LIFT_RADIUS = 0.02  # m: a key pose sent holding something this close to the tcp in the table's plane lifts or lowers it
-KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper")  # a template's parameters
+KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper", "template_frame")  # a template's parameters
 QPOS = ("agent", "qpos")
 TEMPLATES = ("all", "seeded")
 ANCHORS = ("held", "holding")  # besides True (any object) and False (the tcp only)
@@ -294,6 +297,9 @@ class KeyPoseHead(ChunkHead):
         identity6 = torch.tensor([1.0, 0, 0, 0, 1, 0])
         self.proto_rot = nn.Parameter(identity6 + torch.randn(prototypes, 6) * 0.1)
         self.proto_gripper = nn.Parameter(torch.zeros(prototypes))  # each template's gripper logit
+        # each template's own frame query, added to the features' (zero: the same frame choice
+        # for every template, as a head saved before 2026-12-24 chose)
+        self.template_frame = nn.Parameter(torch.zeros(prototypes, width))
         # templates seeded from demos so far; the others are free for later sessions' key poses
         self.register_buffer("template_used", torch.zeros(prototypes, dtype=torch.bool))
         # the command a template sends when it closes the gripper: the demos' own (ManiSkill's
@@ -307,6 +313,8 @@ class KeyPoseHead(ChunkHead):
             state_dict.pop(prefix + name, None)
         # ... and one saved before templates kept their closed command closed at -1
         state_dict.setdefault(prefix + "proto_closed", torch.full((self.prototypes,), -1.0))
+        # ... and one saved before the frame choice was conditioned on the template
+        state_dict.setdefault(prefix + "template_frame", self.template_frame.detach().new_zeros(self.template_frame.shape))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @torch.no_grad()
@@ -552,7 +560,8 @@ class KeyPoseHead(ChunkHead):
     def distribution(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                      names: torch.Tensor | None = None) -> dict:
         """Everything the loss and the prediction need: per (anchor, frame, offset) candidate
-        tcp targets ``[*B, K, A, F, P, 7]``, the log-probabilities of each choice, the
+        tcp targets ``[*B, K, A, F, P, 7]``, the log-probabilities of each choice (the
+        frame's given the template, ``frame_logp [*B, K, F, P]``), the
         templates' gripper logits ``[P]``, the frame poses ``[*B, F, 7]`` and the
         current tcp pose ``[*B, 7]``."""
         layout = frame_layout(observation, self.max_entry_dim)
@@ -583,13 +592,15 @@ class KeyPoseHead(ChunkHead):
             keys = torch.cat([keys, frame_keys[..., [a for a, _ in pairs], :]
                               + frame_keys[..., [b for _, b in pairs], :].roll(c // 2, -1)], -2)
         query = self.frame_query(h).reshape(*batch, k, c)
-        frame_logits = query @ keys.transpose(-1, -2) / math.sqrt(c)  # [*B, K, F1]
+        # the frame given the template: the features' query plus the template's own
+        frame_logits = (query @ keys.transpose(-1, -2)).unsqueeze(-2)  # [*B, K, 1, F1]
+        frame_logits = (frame_logits + (self.template_frame @ keys.transpose(-1, -2)).unsqueeze(-3)) / math.sqrt(c)
         tcp_i = layout.keys.index(TCP_FRAME) if TCP_FRAME in layout.keys else None
         qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
         held_ref = self._held_reference(frames, layout, tcp_i, qpos, pairs)
         if held_ref is not None:  # the object in the hand moves with the tcp: no frame to aim by
-            frame_logits = frame_logits.masked_fill(held_ref.unsqueeze(-2), -1e9)
-        frame_logp = torch.log_softmax(frame_logits, -1)  # [*B, K, F1]
+            frame_logits = frame_logits.masked_fill(held_ref[..., None, None, :], -1e9)
+        frame_logp = torch.log_softmax(frame_logits, -1).transpose(-1, -2)  # [*B, K, F1, P]: log p(frame | template)
 
         # anchors: the tcp itself, then (optionally) every full-pose object frame
         obj = [i for i, (key, full) in enumerate(zip(layout.keys, layout.full_pose))
@@ -671,14 +682,19 @@ class KeyPoseHead(ChunkHead):
 
 def joint_logp(dist: dict) -> torch.Tensor:
     """``[*B, K, A, F1, P]``: log-probability of each (anchor, frame, offset) candidate."""
-    return (dist["anchor_logp"][..., :, None, None] + dist["frame_logp"][..., None, :, None]
+    return (dist["anchor_logp"][..., :, None, None] + dist["frame_logp"][..., None, :, :]
             + dist["offset_logp"][..., None, None, :])
+
+
+def frame_marginal(dist: dict) -> torch.Tensor:
+    """``[*B, K, F1]``: each frame's probability over the templates the head would choose."""
+    return (dist["frame_logp"].exp() * dist["offset_logp"].exp().unsqueeze(-2)).sum(-1)
 
 
 def joint_candidates(dist: dict) -> torch.Tensor:
     """The candidates flattened over their choices: ``[*B, K, A * F1 * P, 7]``."""
     cand = dist["candidates"]
-    shape = torch.broadcast_shapes(cand.shape[:-1], dist["frame_logp"].shape[:-1] + cand.shape[-4:-1])
+    shape = torch.broadcast_shapes(cand.shape[:-1], dist["offset_logp"].shape[:-1] + cand.shape[-4:-1])
     return cand.expand(*shape, 7).flatten(-4, -2)
 
 
@@ -708,7 +724,8 @@ def keypose_errors(candidates: torch.Tensor, target: torch.Tensor, rot_weight: f
     return dpos + rot_weight * drot
 
 
-__all__ = ["FRAME_PRIOR_PENALTY", "KEYPOSE_TEMPLATE_PARAMS", "KeyPoseHead", "frame_layout", "held_objects", "is_frame_entry",
+__all__ = ["FRAME_PRIOR_PENALTY", "KEYPOSE_TEMPLATE_PARAMS", "KeyPoseHead", "frame_layout", "frame_marginal",
+           "held_objects", "is_frame_entry",
            "is_point_set", "point_code",
            "joint_candidates", "joint_logp",
            "keypose_errors", "keyframes_per_demo", "pose_distance"]

@@ -112,7 +112,9 @@ class KeyPoseLoss(LossModule):
         # both), prefer the axes that do not turn with the object
         for i in dist["rotating_frames"]:
             d[..., i] = d[..., i] + self.rotating_penalty / 0.01
-        near = (dist["frame_logp"].exp() * d).sum(-1)
+        # the frame given each template, weighted by how likely the template is (not trained
+        # by this prior: a template is not chosen for its frame's nearness)
+        near = ((dist["frame_logp"].exp() * d.unsqueeze(-1)).sum(-2) * dist["offset_logp"].exp().detach()).sum(-1)
         loss_near = self.near_weight * (near * valid).sum() / denom
         # prefer moving the tcp over moving an object, where the tcp is a candidate at all
         tcp_p = dist["anchor_logp"][..., 0].exp()

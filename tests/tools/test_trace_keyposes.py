@@ -37,9 +37,10 @@ def test_the_printed_decision_names_the_frame_the_head_is_pointed_at(tiny_suite)
         layout = frame_layout(obs.unsqueeze(0), head.max_entry_dim)
         goal = names[0, layout.token_index[layout.keys.index(("extra", "goal_pos"))]]
         head.frame_query.weight.zero_()
-        head.frame_query.bias.copy_(50 * head.frame_key(goal))
+        head.frame_query.bias.zero_()
+        head.template_frame[3] = 50 * head.frame_key(goal)  # template 3's own frame: the goal
         head.proto_logits.weight.zero_()
         head.proto_logits.bias.zero_()
         head.proto_logits.bias[3] = 50.0
     text = trace_keyposes._decision(policy, td)
-    assert text.startswith("frame goal_pos (1.00), template 3 (1.00)"), text
+    assert text.startswith("frame goal_pos (1.00 given the template), template 3 (1.00)"), text

@@ -314,7 +314,7 @@ class KeyPoseHead(ChunkHead):
         # ... and one saved before templates kept their closed command closed at -1
         state_dict.setdefault(prefix + "proto_closed", torch.full((self.prototypes,), -1.0))
         # ... and one saved before the frame choice was conditioned on the template
-        state_dict.setdefault(prefix + "template_frame", self.template_frame.detach().new_zeros(self.template_frame.shape))
+        state_dict.setdefault(prefix + "template_frame", torch.zeros_like(self.template_frame.detach()))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @torch.no_grad()

@@ -8,7 +8,8 @@ mode) on fixed batches of the task's session samples under:
 - ``plain``: ``W_base`` without prompts; ``prompts``: ``W_base`` with the task's prompts;
 - ``own``: the task's prompts with its own trained head ``W_j`` (what the merge is fed);
 - ``merged``: the task's prompts with the merge ``W_hat_j`` of its own session (the head it
-  is served with in that session); ``latest``: with the head every seen task acts with at the
+  is served with in that session: with TOPIC's own templates, its templates refitted to the
+  merge); ``latest``: with the head every seen task acts with at the
   checkpoint (the paper's shared head: the newest merge; absent with ``task_heads``);
 - ``share_<a>``: the task's prompts with ``W_base + a (W_j - W_base)``, the straight line
   from the base head to its own (``a`` = 0, 0.2, ... 1): how much of ``W_j``'s change the
@@ -17,6 +18,7 @@ mode) on fixed batches of the task's session samples under:
   against the frozen merge (R and every head untouched; on a copy, the run is not changed):
   how far prompts alone carry the task through the merged head.
 
+Each head acts with the templates the task may choose (those seeded by its session's end).
 Last line: JSON with the per-task losses and the mean ``merged / own`` ratio.
 
     python tools/bench_merge.py outputs/demo/mini/topic/5shot/seed0 [--batches 4] [--refit-steps 150 --refit-lr 3e-3]
@@ -64,18 +66,24 @@ def merge_losses(strategy, stream, batches: int = 4, batch_size: int = 256, refi
                 return sum(batch_bc_loss(make_bc_loss(m), b).item() for b in data) / len(data)
 
             base, own, merged = strategy.w_base, strategy.graph.weights[slot], strategy.slot_weights[slot]
+
+            def acting(weights, slot=slot):  # with the templates the task may choose (own templates)
+                if not strategy.slot_templates:
+                    return weights
+                return strategy._with_templates(weights, strategy.slot_templates[slot])
+
             row = {}
-            with base.to_module(policy):
+            with acting(base).to_module(policy):
                 row["plain"], row["prompts"] = loss(policy), loss(module)
-            with own.to_module(policy):
+            with acting(own).to_module(policy):
                 row["own"] = loss(module)
-            with merged.to_module(policy):
+            with acting(merged).to_module(policy):
                 row["merged"] = loss(module)
             if not strategy.task_heads:
-                with strategy.current.to_module(policy):
+                with acting(strategy.current).to_module(policy):
                     row["latest"] = loss(module)
             for a in SHARES:
-                with (base + a * (own - base)).to_module(policy):
+                with acting(base + a * (own - base)).to_module(policy):
                     row[f"share_{a:.1f}"] = loss(module)
             if refit_steps:
                 params = strategy.prompts.task_parameters(slot)

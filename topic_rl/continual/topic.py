@@ -29,6 +29,21 @@ task's W is trained, stored and merged at that scope; the policy itself keeps R 
 ``W_base``, and the weights are swapped in per task at evaluation
 (:class:`~topic_rl.modules.policy.PerTaskWeights`).
 
+Own templates (``own_templates=True``, the default; ours: the paper's head has no per-task
+rows). The key-pose head's templates seeded in an incremental session (free slots, from its
+new task's demos) are that task's own, as its prompts are, not a part of the shared W:
+
+- the CES merge leaves them out: ``W_hat_j`` takes them from ``W_j``; the merge mixes
+  the shared weights and the base session's templates only. (Merged, a new template's
+  choice logits are a fifth of the trained ones plus ``W_base``'s untrained rows: the merge
+  was ``W_base`` for the new task, BENCHMARKS.md, "Why the merge erases the new task".)
+- ``topic`` then fits the new task's prompts and own templates (their offsets, frames,
+  grippers and choice logits) to the merged head on its shots (``refit_steps`` at
+  ``refit_lr``), every other parameter frozen at the merge;
+- later sessions (merges, ``tsp``'s fine-tuning) leave them as their session ended;
+- a task never chooses a template seeded after its session (``template_used`` is swapped
+  per task, as PackNet does), so no other task acts differently because of them.
+
 ``prompt_attention="read_only"`` with ``prompt_gate=True`` (ours; the paper does not say how
 prompts meet a trained encoder) makes a task's prompts start from the base policy's own
 function: the language and observation tokens do not attend to the prompts, and the prompts'
@@ -57,7 +72,7 @@ from topic_rl.continual.base import Strategy, require_positive
 from topic_rl.continual.ces import TaskRelationGraph
 from topic_rl.continual.trainer import BCTrainer
 from topic_rl.data.buffers import SessionPartition
-from topic_rl.modules.keypose_head import KEYPOSE_TEMPLATE_PARAMS
+from topic_rl.modules.keypose_head import KEYPOSE_TEMPLATE_PARAMS, template_rows
 from topic_rl.modules.policy import (
     PerTaskWeights,
     action_head,
@@ -97,6 +112,11 @@ class TSP(Strategy):
         base_prompts: train the base tasks' prompts in stage 1 too (module docstring).
         lookup_margin: the task lookup's margin rule (picks closer than this are counted as
             ambiguous in ``results.json``; 0: off).
+        own_templates: key-pose templates seeded in an incremental session are its task's own
+            (module docstring, "Own templates").
+        refit_steps, refit_lr: ``topic`` with ``own_templates``: BC steps and lr that fit the
+            new task's prompts and own templates to the merged head (default: the session's
+            steps, lr 1e-3; 0 steps: no refit).
     """
 
     name = "tsp"
@@ -109,7 +129,8 @@ class TSP(Strategy):
                  temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
                  weight_scope: str = "head",
                  prompt_attention: str = "full", prompt_gate: bool = False, base_prompts: bool = False,
-                 lookup_margin: float = 0.0, **kwargs):
+                 lookup_margin: float = 0.0, own_templates: bool = True, refit_steps: int | None = None,
+                 refit_lr: float = 1e-3, **kwargs):
         super().__init__(policy, encoder, **kwargs)
         require_positive(num_prompts=num_prompts, stage2_steps=stage2_steps, descriptor_samples=descriptor_samples)
         width = policy_width(policy)
@@ -133,6 +154,14 @@ class TSP(Strategy):
         self.weight_names = policy_weight_names(policy, weight_scope)
         self.slot_weights: list[TensorDict] = []  # per prompt slot: the W the task ended its session with
         self.sessions_done = 0
+        if refit_steps is not None and refit_steps < 0:
+            raise ValueError(f"method.options.refit_steps must be 0 or more, got {refit_steps}")
+        require_positive(refit_lr=refit_lr)
+        self.own_templates = own_templates
+        self.refit_cfg = replace(self.session_cfg, lr=refit_lr,
+                                 steps=self.session_cfg.steps if refit_steps is None else refit_steps)
+        self.template_session: torch.Tensor | None = None  # [P]: the session that seeded each template (-1: none)
+        self.slot_templates: list[torch.Tensor] = []  # per prompt slot: the templates seeded by its session's end
 
     # ------------------------------------------------------------------ weights
     def _task_policy(self):
@@ -241,6 +270,11 @@ class TSP(Strategy):
         return {}
 
     def end_session(self, session) -> None:
+        used = getattr(action_head(self.policy), "template_used", None)
+        if used is not None:
+            if self.template_session is None:
+                self.template_session = torch.full(used.shape, -1, dtype=torch.long)
+            self.template_session[used & (self.template_session < 0)] = session.index
         if session.index == 0:  # stage 2, on every base task
             self.w_base = weights_of(self.policy, self.weight_names)
             self._freeze_backbone()
@@ -253,25 +287,94 @@ class TSP(Strategy):
             self.fusion.requires_grad_(False)
             self.current = self.w_base.clone()
             self.slot_weights = [w.clone() for w in self.graph.weights]
+            self.slot_templates = [used.clone() for _ in self.graph.weights] if used is not None else []
         else:
+            owned = self.own_templates and used is not None
             for j in range(len(self.slot_weights), len(self.graph)):  # this session's nodes, in order
                 if self.use_ces:
-                    self.current = self.graph.merged_weights(j, self.w_base, self.lambda1, self.lambda2,
-                                                             self.ces_normalize)
+                    head = self.graph.merged_weights(j, self.w_base, self.lambda1, self.lambda2,
+                                                     self.ces_normalize)
                 else:
-                    self.current = self.graph.weights[j].clone()
+                    head = self.graph.weights[j].clone()
+                if owned:
+                    head = self._keep_own_templates(head, self.graph.weights[j], session.index)
+                    if self.use_ces and self.refit_cfg.steps:
+                        head = self._refit(self.graph.names[j], head, session)
+                self.current = head
                 self.slot_weights.append(self.current.clone())
+                if used is not None:
+                    self.slot_templates.append(used.clone())
         self.sessions_done = session.index + 1
         self.policy.eval()
+
+    # ------------------------------------------------------------------ own templates
+    def _template_mask(self, name: str, templates: torch.Tensor) -> torch.Tensor | None:
+        return template_rows(name, templates, action_head(self.policy).horizon)
+
+    def _keep_own_templates(self, head: TensorDict, own: TensorDict, index: int) -> TensorDict:
+        """``head`` with the rows of the templates seeded in incremental sessions taken from
+        their owner: session ``index``'s from ``own`` (its task's ``W_j``), earlier sessions'
+        from the head every seen task used so far (merges and fine-tuning leave them alone)."""
+        this = self.template_session == index
+        earlier = (self.template_session >= 1) & (self.template_session < index)
+        flat, own_flat, old_flat = head.flatten_keys("."), own.flatten_keys("."), self.current.flatten_keys(".")
+        for name in flat.keys():
+            rows_now, rows_before = self._template_mask(name, this), self._template_mask(name, earlier)
+            if rows_now is None:
+                continue
+            flat[name][rows_now] = own_flat[name][rows_now]
+            flat[name][rows_before] = old_flat[name][rows_before]
+        return flat.unflatten_keys(".")
+
+    def _refit(self, task_name: str, head: TensorDict, session) -> TensorDict:
+        """The new task's prompts and own templates (rows seeded in ``session``) trained on its
+        shots against ``head`` (every other parameter frozen at it); ``head`` with those rows
+        replaced. No other task acts differently: its prompts, the shared weights and the
+        templates it may choose are untouched."""
+        slot = self.slots[task_name]
+        view = SessionPartition(session.index, {task_name: session.partition.task_buffer(task_name)},
+                                session.partition.generator)
+        assign_weights(self.policy, head)
+        self._freeze_backbone()
+        named = dict(self.policy.named_parameters())
+        rows = self.template_session == session.index
+        masks = {n: m for n in self.weight_names if (m := self._template_mask(n, rows)) is not None}
+        params = [*self.prompts.task_parameters(slot), *(named[n].requires_grad_(True) for n in masks)]
+        hooks = [named[n].register_hook(lambda g, m=m: g * m.to(g.dtype).view(-1, *[1] * (g.dim() - 1)))
+                 for n, m in masks.items()]
+        trainer = BCTrainer(self._task_policy(), self.refit_cfg, params=params, logger=self.logger,
+                            log_prefix=f"session{session.index}/{task_name}/refit",
+                            log_step_offset=self.trained_steps)
+        try:
+            trainer.fit(view)
+        finally:
+            for hook in hooks:
+                hook.remove()
+        self.trained_steps += trainer.step
+        self._freeze_backbone()
+        out = weights_of(self.policy, self.weight_names).flatten_keys(".")
+        kept = head.flatten_keys(".")
+        for name, m in masks.items():  # weight decay reaches every row: the others stay exactly as merged
+            out[name][~m] = kept[name][~m]
+        assign_weights(self.policy, self.w_base)
+        return out.unflatten_keys(".")
+
+    def _with_templates(self, weights: TensorDict, templates: torch.Tensor) -> TensorDict:
+        """``weights`` acting with only ``templates`` seeded (a task never chooses a template
+        seeded after its session)."""
+        key = next(n for n in self.weight_names if n.endswith("proto_pos")).rsplit(".", 1)[0] + ".template_used"
+        return weights.clone().update(TensorDict({key: templates}, []).unflatten_keys("."))
 
     def _freeze_backbone(self) -> None:
         for p in self.policy.parameters():
             p.requires_grad_(False)
 
     def eval_policy(self) -> nn.Module:
-        if self.sessions_done <= 1 or self.task_heads:  # each seen task its own W
-            return self.policy_with(self.slot_weights)
-        return self.policy_with(self.current)
+        own = self.sessions_done <= 1 or self.task_heads  # each seen task its own W
+        if not (self.own_templates and self.slot_templates):
+            return self.policy_with(self.slot_weights if own else self.current)
+        heads = self.slot_weights if own else [self.current] * len(self.slot_weights)
+        return self.policy_with([self._with_templates(w, t) for w, t in zip(heads, self.slot_templates)])
 
     # ------------------------------------------------------------------ state
     def base_signature(self) -> dict | None:
@@ -300,6 +403,7 @@ class TSP(Strategy):
                 "w_base": None if self.w_base is None else self.w_base.to_dict(),
                 "current": None if self.current is None else self.current.to_dict(),
                 "slot_weights": [w.to_dict() for w in self.slot_weights],
+                "template_session": self.template_session, "slot_templates": list(self.slot_templates),
                 "sessions_done": self.sessions_done}
 
     def load_state_dict(self, state: dict) -> None:
@@ -312,6 +416,8 @@ class TSP(Strategy):
         self.w_base = None if state["w_base"] is None else TensorDict(state["w_base"], [])
         self.current = None if state["current"] is None else TensorDict(state["current"], [])
         self.slot_weights = [TensorDict(w, []) for w in state["slot_weights"]]
+        self.template_session = state.get("template_session")  # absent in checkpoints before own templates
+        self.slot_templates = list(state.get("slot_templates", []))
         self.sessions_done = int(state["sessions_done"])
         if self.sessions_done:
             self._freeze_backbone()
@@ -341,6 +447,10 @@ class TSP(Strategy):
             out["base_prompts"] = True
         if self.lookup.margin:  # absent by default: older runs resume
             out["lookup_margin"] = self.lookup.margin
+        if self.own_templates:  # changes what every key-pose run does: runs from before it do not resume
+            out["own_templates"] = True
+            if self.use_ces:
+                out.update(refit_steps=self.refit_cfg.steps, refit_lr=self.refit_cfg.lr)
         if self.use_ces:
             out.update(lambda1=self.lambda1, lambda2=self.lambda2, relation=self.graph.relation,
                        ces_normalize=self.ces_normalize)

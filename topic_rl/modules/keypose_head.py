@@ -80,8 +80,31 @@ SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float e
 LIFT_RADIUS = 0.02  # m: a key pose sent holding something this close to the tcp in the table's plane lifts or lowers it
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper", "template_frame")  # a template's parameters
 QPOS = ("agent", "qpos")
+MASKED_LOGP = -1e8  # a joint log-probability below this is a choice masked out (by a -1e9 logit)
 TEMPLATES = ("all", "seeded")
 ANCHORS = ("held", "holding")  # besides True (any object) and False (the tcp only)
+
+
+def template_rows(name: str, templates: torch.Tensor, horizon: int) -> torch.Tensor | None:
+    """Which rows of the key-pose head's parameter ``name`` (as in ``named_parameters``)
+    belong to the templates ``templates [P]`` (bool): a template's own parameters
+    (``KEYPOSE_TEMPLATE_PARAMS``, one row per template) and its choice logits (the rows
+    ``k * P + p`` of ``proto_logits``, one per key pose ``k < horizon``); ``None`` for a
+    parameter every template shares.
+
+    Example:
+        >>> import torch
+        >>> template_rows("head.proto_logits.bias", torch.tensor([False, True]), 2).tolist()
+        [False, True, False, True]
+        >>> template_rows("head.trunk.1.weight", torch.tensor([False, True]), 2) is None
+        True
+    """
+    leaf = name.rsplit(".", 1)[-1]
+    if leaf in KEYPOSE_TEMPLATE_PARAMS:
+        return templates
+    if name.endswith(("proto_logits.weight", "proto_logits.bias")):
+        return templates.repeat(horizon)
+    return None
 
 
 def is_frame_entry(key: tuple[str, ...], numel: int) -> bool:
@@ -666,7 +689,10 @@ class KeyPoseHead(ChunkHead):
                 # a template that opens or closes the gripper where it is does move it
                 opens = (logit > 0).repeat(still.shape[-1] // logit.shape[-1])  # [N]
                 still = still & (opens == dist["gripper_open"][..., None, None])
-            still = still & ~still.all(-1, keepdim=True)  # something must remain
+            # something must remain, and a masked-out choice (an unseeded template, a frame or
+            # an anchor ruled out) is nothing that could
+            still = still | (joint[..., :1, :] < MASKED_LOGP)
+            still = still & ~still.all(-1, keepdim=True)
             first = joint[..., :1, :].masked_fill(still, float("-inf"))
             joint = torch.cat([first, joint[..., 1:, :]], -2)
         best = joint.argmax(-1)  # [*B, K]
@@ -728,4 +754,4 @@ __all__ = ["FRAME_PRIOR_PENALTY", "KEYPOSE_TEMPLATE_PARAMS", "KeyPoseHead", "fra
            "held_objects", "is_frame_entry",
            "is_point_set", "point_code",
            "joint_candidates", "joint_logp",
-           "keypose_errors", "keyframes_per_demo", "pose_distance"]
+           "keypose_errors", "keyframes_per_demo", "pose_distance", "template_rows"]

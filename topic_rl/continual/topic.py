@@ -11,10 +11,11 @@ Training follows the paper's three stages (SPEC.md 4):
    then its node.
 
 Which head acts (our reading of the paper, whose eq. 4 uses one updated policy for every
-task): after session 0 each base task uses its own ``(P_i, W_i)``; after session ``j >= 1``
-every seen task uses one head with its own prompts. ``topic`` makes that head the CES merge
-``W_hat_j`` and starts the next task's head from it; ``tsp`` (the ablation) uses the newest
-trained ``W_j`` and fine-tunes it onward. The task, and so its prompts, is found from the
+task): every seen task uses one head with its own prompts. After session 0 that head is
+``W_base`` (the stage-2 heads ``W_i`` are the graph's nodes: serving them instead measured
+worse, PullCube 0.6 against 1.0 on mini at two of three seeds, BENCHMARKS.md); after session
+``j >= 1``, ``topic`` makes it the CES merge ``W_hat_j`` and starts the next task's head from
+it; ``tsp`` (the ablation) uses the newest trained ``W_j`` and fine-tunes it onward. The task, and so its prompts, is found from the
 instruction (its suite wordings registered) and the observation's layout
 (:class:`~topic_rl.modules.tsp.InstructionTaskLookup`).
 
@@ -370,7 +371,7 @@ class TSP(Strategy):
             p.requires_grad_(False)
 
     def eval_policy(self) -> nn.Module:
-        own = self.sessions_done <= 1 or self.task_heads  # each seen task its own W
+        own = self.task_heads or self.current is None  # each seen task its own W
         if not (self.own_templates and self.slot_templates):
             return self.policy_with(self.slot_weights if own else self.current)
         heads = self.slot_weights if own else [self.current] * len(self.slot_weights)

@@ -17,5 +17,5 @@ options:
   base_prompts: false    # true: the base tasks' prompts are trained in stage 1 too, with R and W_base (ours)
   lookup_margin: 0.0     # > 0: a task pick whose score beats the runner-up by less is counted ambiguous (results.json)
   own_templates: true    # key-pose templates seeded in an incremental session are its task's own: kept out of the merge, refit to it, hidden from earlier tasks (ours)
-  refit_steps: null      # own_templates: BC steps fitting the new task's prompts and own templates to the merged head (null: session.steps; 0: none)
+  refit_steps: 600       # own_templates: BC steps fitting the new task's prompts and own templates to the merged head (null: session.steps; 0: none); 600 measured above 150 and 1200 on mini (BENCHMARKS.md)
   refit_lr: 1.0e-3       # their lr

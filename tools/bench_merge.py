@@ -19,9 +19,12 @@ mode) on fixed batches of the task's session samples under:
   how far prompts alone carry the task through the merged head.
 
 Each head acts with the templates the task may choose (those seeded by its session's end).
+``--episodes N`` also rolls out each incremental task (its run's evaluation seeds and
+settings) under ``own`` and ``merged``: ``success`` in the JSON; ``--tasks A,B`` limits it.
 Last line: JSON with the per-task losses and the mean ``merged / own`` ratio.
 
     python tools/bench_merge.py outputs/demo/mini/topic/5shot/seed0 [--batches 4] [--refit-steps 150 --refit-lr 3e-3]
+        [--episodes 5 [--tasks UnstackCube]]
 """
 
 from __future__ import annotations
@@ -110,12 +113,49 @@ def merge_losses(strategy, stream, batches: int = 4, batch_size: int = 256, refi
     return out
 
 
+def merge_success(strategy, run: Path, episodes: int, names: list[str] | None = None) -> dict[str, dict[str, float]]:
+    """Success of each incremental task (``names``: those only) over ``episodes`` of its run's
+    evaluation seeds, acting with its prompts and its own ``W_j`` (``own``) or the head of its
+    own session (``merged``), each with the templates it may choose; every other task as served."""
+    from dataclasses import replace as replace_cfg
+
+    from omegaconf import OmegaConf
+    from utils import make_eval_config, make_suite
+
+    from topic_rl.fsail.evaluator import Evaluator
+
+    cfg = OmegaConf.create(json.loads((run / "results.json").read_text())["config"])
+    suite = make_suite(cfg.suite)
+    seen = {name for name, slot in strategy.slots.items() if slot < len(strategy.slot_weights)}
+    tasks = [t for t in suite.tasks if t.split != "base" and t.name in seen and (not names or t.name in names)]
+    if names and len(tasks) != len(names):
+        raise SystemExit(f"--tasks {','.join(names)}: the checkpoint's incremental tasks are "
+                         f"{', '.join(t.name for t in suite.tasks if t.split != 'base' and t.name in seen)}")
+    evaluator = Evaluator(suite, replace_cfg(make_eval_config(cfg), episodes=episodes, repeats=1, progress=False))
+
+    def acting(weights, slot):
+        return strategy._with_templates(weights, strategy.slot_templates[slot]) if strategy.slot_templates else weights
+
+    out = {"own": {}, "merged": {}}
+    for task in tasks:
+        slot = strategy.slots[task.name]
+        for label, head in (("own", strategy.graph.weights[slot]), ("merged", strategy.slot_weights[slot])):
+            heads = [acting(head if s == slot else w, s) for s, w in enumerate(strategy.slot_weights)]
+            rate = evaluator.evaluate(strategy.policy_with(heads), [task], identify=strategy.identify)[task.name]
+            out[label][task.name] = round(float(rate.mean()), 4)
+        print(f"success {task.name}: own {out['own'][task.name]}  merged {out['merged'][task.name]}", flush=True)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="a topic run folder of recipes/fsail.py")
     parser.add_argument("--batches", type=int, default=4, help="batches of 256 per task")
     parser.add_argument("--refit-steps", type=int, default=0, help="re-train the prompts against the merge")
     parser.add_argument("--refit-lr", type=float, default=None, help="their lr (default: the session's)")
+    parser.add_argument("--episodes", type=int, default=0,
+                        help="also roll out each incremental task under own and merged (0: no rollouts)")
+    parser.add_argument("--tasks", default=None, help="comma-separated incremental tasks to roll out (default: all)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     strategy, stream = load_run(args.run)
@@ -128,6 +168,9 @@ def main() -> None:
     if args.refit_steps:
         out.update(refit_steps=args.refit_steps, refit_lr=args.refit_lr or strategy.session_cfg.lr,
                    refit_over_own=round(sum(r["refit"] / r["own"] for r in losses.values()) / len(losses), 3))
+    if args.episodes:
+        out["success"] = merge_success(strategy, args.run, args.episodes,
+                                       args.tasks.split(",") if args.tasks else None)
     print(json.dumps(out))
 
 

@@ -13,6 +13,10 @@ fixed batches of that task's demos under four policies:
   the head every seen task acts with at that checkpoint (``topic``: the CES merge);
 
 and, with gated prompts, ``gate_abs_mean``: the mean ``|g|`` of the task's trained gate.
+``--episodes N`` also rolls out every base task (its run's evaluation seeds and settings, the
+base session's templates) with its prompts under ``own`` (each base task its own ``W_i``: what
+session 0 served before 2026-12-24) and under ``prompts`` (``W_base``: what it serves since):
+``success`` in the JSON.
 
 ``fresh / plain`` above 1 means that adding prompts to the frozen base encoder makes it worse
 before stage 2 trains anything; ``own / plain`` above 1 means stage 2 did not recover it.
@@ -22,7 +26,7 @@ base (same suite and seed; the batches are the same, drawn by task slot) and add
 ``own_over_reference_plain``, its ``own`` over that run's ``plain``.
 Last line: JSON with the per-task losses and the mean ratios.
 
-    python tools/bench_stage2.py outputs/fsail15_low/topic/1shot/seed0 [--batches 4] [--reference RUN]
+    python tools/bench_stage2.py outputs/fsail15_low/topic/1shot/seed0 [--batches 4] [--reference RUN] [--episodes 5]
 """
 
 from __future__ import annotations
@@ -112,12 +116,39 @@ def stage2_losses(strategy, stream, batches: int = 4, batch_size: int = 256) -> 
     return out
 
 
+def stage2_success(strategy, run: Path, episodes: int) -> dict[str, dict[str, float]]:
+    """Success of every base task over ``episodes`` of its run's evaluation seeds, with its
+    prompts and its own ``W_i`` (``own``) or ``W_base`` (``prompts``)."""
+    from dataclasses import replace
+
+    from omegaconf import OmegaConf
+    from utils import make_eval_config, make_suite
+
+    from topic_rl.fsail.evaluator import Evaluator
+
+    cfg = OmegaConf.create(json.loads((run / "results.json").read_text())["config"])
+    suite = make_suite(cfg.suite)
+    evaluator = Evaluator(suite, replace(make_eval_config(cfg), episodes=episodes, repeats=1, progress=False))
+    base = [t for t in suite.tasks if t.split == "base"]
+    out = {}
+    for label, own in (("own", True), ("prompts", False)):
+        heads = [w if own and slot < len(base) else strategy.w_base for slot, w in enumerate(strategy.slot_weights)]
+        if strategy.slot_templates:  # own templates: the base session's, as session 0 served them
+            heads = [strategy._with_templates(w, strategy.slot_templates[0]) for w in heads]
+        rates = evaluator.evaluate(strategy.policy_with(heads), base, identify=strategy.identify)
+        out[label] = {name: round(float(r.mean()), 4) for name, r in rates.items()}
+        print(f"success, {label}: {out[label]}", flush=True)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="a tsp/topic run folder of recipes/fsail.py")
     parser.add_argument("--batches", type=int, default=4, help="batches of 256 per task")
     parser.add_argument("--reference", type=Path, default=None,
                         help="a tsp/topic run on the shared plain base: own / its plain")
+    parser.add_argument("--episodes", type=int, default=0,
+                        help="also roll out every base task under own and prompts (0: no rollouts)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     strategy, stream = load_run(args.run)
@@ -140,6 +171,8 @@ def main() -> None:
                    own_over_reference_plain=mean_ratio("own", reference))
         if "shared_over_plain" in out:
             out["shared_over_reference_plain"] = mean_ratio("shared", reference)
+    if args.episodes:
+        out["success"] = stage2_success(strategy, args.run, args.episodes)
     print(json.dumps(out))
 
 

@@ -40,7 +40,7 @@ import torch
 import topic_rl  # noqa: F401  (Vulkan before sapien)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_stage2 import load_run  # noqa: E402
+from bench_stage2 import load_run, run_evaluator  # noqa: E402
 
 SHARES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 
@@ -113,25 +113,17 @@ def merge_losses(strategy, stream, batches: int = 4, batch_size: int = 256, refi
     return out
 
 
-def merge_success(strategy, run: Path, episodes: int, names: list[str] | None = None) -> dict[str, dict[str, float]]:
-    """Success of each incremental task (``names``: those only) over ``episodes`` of its run's
-    evaluation seeds, acting with its prompts and its own ``W_j`` (``own``) or the head of its
-    own session (``merged``), each with the templates it may choose; every other task as served."""
-    from dataclasses import replace as replace_cfg
-
-    from omegaconf import OmegaConf
-    from utils import make_eval_config, make_suite
-
-    from topic_rl.fsail.evaluator import Evaluator
-
-    cfg = OmegaConf.create(json.loads((run / "results.json").read_text())["config"])
-    suite = make_suite(cfg.suite)
+def merge_success(strategy, evaluator, names: list[str] | None = None) -> dict[str, dict[str, float]]:
+    """Success of each incremental task (``names``: those only) over ``evaluator``'s episodes
+    (``bench_stage2.run_evaluator``), acting with its prompts and its own ``W_j`` (``own``) or
+    the head of its own session (``merged``), each with the templates it may choose; every
+    other task as served."""
     seen = {name for name, slot in strategy.slots.items() if slot < len(strategy.slot_weights)}
-    tasks = [t for t in suite.tasks if t.split != "base" and t.name in seen and (not names or t.name in names)]
+    incremental = [t for t in evaluator.suite.tasks if t.split != "base" and t.name in seen]
+    tasks = [t for t in incremental if not names or t.name in names]
     if names and len(tasks) != len(names):
         raise SystemExit(f"--tasks {','.join(names)}: the checkpoint's incremental tasks are "
-                         f"{', '.join(t.name for t in suite.tasks if t.split != 'base' and t.name in seen)}")
-    evaluator = Evaluator(suite, replace_cfg(make_eval_config(cfg), episodes=episodes, repeats=1, progress=False))
+                         f"{', '.join(t.name for t in incremental)}")
 
     def acting(weights, slot):
         return strategy._with_templates(weights, strategy.slot_templates[slot]) if strategy.slot_templates else weights
@@ -169,7 +161,7 @@ def main() -> None:
         out.update(refit_steps=args.refit_steps, refit_lr=args.refit_lr or strategy.session_cfg.lr,
                    refit_over_own=round(sum(r["refit"] / r["own"] for r in losses.values()) / len(losses), 3))
     if args.episodes:
-        out["success"] = merge_success(strategy, args.run, args.episodes,
+        out["success"] = merge_success(strategy, run_evaluator(args.run, args.episodes),
                                        args.tasks.split(",") if args.tasks else None)
     print(json.dumps(out))
 

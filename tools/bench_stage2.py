@@ -43,6 +43,35 @@ import topic_rl  # noqa: F401  (Vulkan before sapien)
 REPO = Path(__file__).resolve().parents[1]
 
 
+def run_config(run: Path, methods: tuple[str, ...] = ("tsp", "topic")):
+    """The config a run folder of ``recipes/fsail.py`` ran with (its ``results.json``), of one
+    of ``methods``; refused with what to pass where the folder is not such a run."""
+    from omegaconf import OmegaConf
+
+    results, ckpt = run / "results.json", run / "checkpoint.pt"
+    for path in (results, ckpt):
+        if not path.is_file():
+            raise SystemExit(f"{path}: missing; pass the folder of a {'/'.join(methods)} run of recipes/fsail.py")
+    cfg = OmegaConf.create(json.loads(results.read_text())["config"])
+    if cfg.method.name not in methods:
+        raise SystemExit(f"{results}: a {cfg.method.name} run; this tool reads {'/'.join(methods)} runs only")
+    return cfg
+
+
+def run_evaluator(run: Path, episodes: int):
+    """An :class:`~topic_rl.fsail.evaluator.Evaluator` with the run's evaluation settings and
+    seeds, ``episodes`` per task, one repeat."""
+    from dataclasses import replace
+
+    sys.path.insert(0, str(REPO / "recipes"))
+    from utils import make_eval_config, make_suite
+
+    from topic_rl.fsail.evaluator import Evaluator
+
+    cfg = run_config(run)
+    return Evaluator(make_suite(cfg.suite), replace(make_eval_config(cfg), episodes=episodes, repeats=1, progress=False))
+
+
 def load_run(run: Path):
     """The run's strategy (state from its checkpoint) and its stream."""
     from omegaconf import OmegaConf
@@ -54,20 +83,14 @@ def load_run(run: Path):
     sys.path.insert(0, str(REPO / "recipes"))
     from utils import bc_config, make_cfg_policy, make_suite, make_targets
 
-    results, ckpt = run / "results.json", run / "checkpoint.pt"
-    for path in (results, ckpt):
-        if not path.is_file():
-            raise SystemExit(f"{path}: missing; pass the folder of a tsp/topic run of recipes/fsail.py")
-    cfg = OmegaConf.create(json.loads(results.read_text())["config"])
-    if cfg.method.name not in ("tsp", "topic"):
-        raise SystemExit(f"{results}: a {cfg.method.name} run; stage 2 exists only in tsp and topic runs")
+    cfg = run_config(run)
     suite = make_suite(cfg.suite)
     encoder = FrozenTextEncoder()
     policy = make_cfg_policy(cfg, suite, encoder)
     strategy = make_strategy(cfg.method.name, policy, encoder, base=bc_config(cfg.train),
                              session=bc_config(cfg.session), logger=None,
                              **OmegaConf.to_container(cfg.method.options, resolve=True))
-    strategy.load_state_dict(torch.load(ckpt, map_location="cpu", weights_only=False)["strategy"])
+    strategy.load_state_dict(torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=False)["strategy"])
     # the run's own targets (key poses or dense chunks) and wordings, as recipes/fsail.py builds them
     stream = FSAILStream(suite, cfg.shots, seed=cfg.seed, horizon=make_targets(cfg),
                          memory_per_task=strategy.memory_per_task, access=strategy.access,
@@ -116,20 +139,10 @@ def stage2_losses(strategy, stream, batches: int = 4, batch_size: int = 256) -> 
     return out
 
 
-def stage2_success(strategy, run: Path, episodes: int) -> dict[str, dict[str, float]]:
-    """Success of every base task over ``episodes`` of its run's evaluation seeds, with its
-    prompts and its own ``W_i`` (``own``) or ``W_base`` (``prompts``)."""
-    from dataclasses import replace
-
-    from omegaconf import OmegaConf
-    from utils import make_eval_config, make_suite
-
-    from topic_rl.fsail.evaluator import Evaluator
-
-    cfg = OmegaConf.create(json.loads((run / "results.json").read_text())["config"])
-    suite = make_suite(cfg.suite)
-    evaluator = Evaluator(suite, replace(make_eval_config(cfg), episodes=episodes, repeats=1, progress=False))
-    base = [t for t in suite.tasks if t.split == "base"]
+def stage2_success(strategy, evaluator) -> dict[str, dict[str, float]]:
+    """Success of every base task over ``evaluator``'s episodes (:func:`run_evaluator`), with
+    its prompts and its own ``W_i`` (``own``) or ``W_base`` (``prompts``)."""
+    base = [t for t in evaluator.suite.tasks if t.split == "base"]
     out = {}
     for label, own in (("own", True), ("prompts", False)):
         heads = [w if own and slot < len(base) else strategy.w_base for slot, w in enumerate(strategy.slot_weights)]
@@ -172,7 +185,7 @@ def main() -> None:
         if "shared_over_plain" in out:
             out["shared_over_reference_plain"] = mean_ratio("shared", reference)
     if args.episodes:
-        out["success"] = stage2_success(strategy, args.run, args.episodes)
+        out["success"] = stage2_success(strategy, run_evaluator(args.run, args.episodes))
     print(json.dumps(out))
 
 

@@ -4,6 +4,7 @@ import torch
 from topic_rl.continual import MixedSource, make_strategy
 from topic_rl.continual.trainer import BCConfig, batch_bc_loss, make_bc_loss
 from topic_rl.envs.factory import make_env
+from topic_rl.fsail.evaluator import EvalConfig, Evaluator
 from topic_rl.fsail.stream import FSAILStream
 from topic_rl.modules.policy import action_head, make_policy
 from topic_rl.modules.text import FrozenTextEncoder
@@ -262,6 +263,13 @@ def test_bench_stage2_losses_cover_the_shared_merged_head_and_leave_prompts_unto
         assert set(row) == {"plain", "prompts", "fresh", "own", "shared"}  # one shared head after session 1
         assert row["plain"] != row["prompts"]  # a base trained with prompts depends on them
     assert all(torch.equal(a, b) for a, b in zip(prompts, strategy.prompts.table.slots))
+    # --episodes: every base task rolled out under its own stage-2 head and under W_base, on real envs
+    evaluator = Evaluator(tiny_suite, EvalConfig(episodes=1, repeats=1, num_workers=1, progress=False))
+    success = bench.stage2_success(strategy, evaluator)
+    assert set(success) == {"own", "prompts"}
+    assert all(list(rates) == ["PushCube", "PullCube"] and all(0 <= r <= 1 for r in rates.values())
+               for rates in success.values())
+    assert all(torch.equal(a, b) for a, b in zip(prompts, strategy.prompts.table.slots))
 
 
 def test_bench_merge_places_the_merge_on_the_line_from_the_base_head_and_leaves_the_run_untouched(
@@ -289,6 +297,14 @@ def test_bench_merge_places_the_merge_on_the_line_from_the_base_head_and_leaves_
     assert row["refit"] < row["merged"]  # prompts fitted to the merge lower its loss
     # the run itself is unchanged: same policy, same prompts
     assert torch.equal(strategy.eval_policy()(obs.clone())["action_chunk"], before)
+    # --episodes: the incremental task rolled out under its own W_j and its served merge, on real envs
+    evaluator = Evaluator(tiny_suite, EvalConfig(episodes=1, repeats=1, num_workers=1, progress=False))
+    success = bench.merge_success(strategy, evaluator, ["PickCube"])
+    assert set(success) == {"own", "merged"} and all(list(r) == ["PickCube"] for r in success.values())
+    assert all(0 <= r["PickCube"] <= 1 for r in success.values())
+    assert torch.equal(strategy.eval_policy()(obs.clone())["action_chunk"], before)
+    with pytest.raises(SystemExit, match="the checkpoint's incremental tasks are PickCube"):
+        bench.merge_success(strategy, evaluator, ["PushCube"])  # a base task is no incremental one
 
 
 @pytest.mark.parametrize("method, options, message", [

@@ -54,6 +54,7 @@ session:                 # every incremental session
   grad_clip: 1.0
   loss_function: l1
   object_shift: 0.15     # key poses: objects moved apart at random in training (m, BENCHMARKS.md, the diagonal; 0: off)
+  gripper_weight: 4.0    # key poses: a wrong gripper's cost in pose-error units (cm); 1 let TOPIC's refit grasp UnstackCube with an open-gripper template, 0/5 against 5/5 (BENCHMARKS.md)
   checkpoint_every: 100000
 eval:                    # with policy.action=keypose, steps_per_chunk and temporal_ensemble do not apply
   executor: null         # key poses: KeyPoseEnv's ExecutorConfig fields (null: its defaults)

@@ -19,12 +19,19 @@ mode) on fixed batches of the task's session samples under:
   how far prompts alone carry the task through the merged head.
 
 Each head acts with the templates the task may choose (those seeded by its session's end).
+``--fit`` (key-pose runs) adds, per incremental task, how its first predicted key pose fits
+the demos' (``fit``: the share within 2 cm with the right gripper command; ``gripper``: the
+share with the right command), on its shots and on its pool's other demos (``heldout``,
+where the pool has more than the shots), under ``own``, ``merged`` and ``latest``, and under
+``latest`` with one group of the head's shared parameters (``SHARED_GROUPS``) taken back
+from the head of the task's own session (``latest+<group>``): which shared weights a later
+merge moved that the task needed.
 ``--episodes N`` also rolls out each incremental task (its run's evaluation seeds and
 settings) under ``own`` and ``merged``: ``success`` in the JSON; ``--tasks A,B`` limits it.
 Last line: JSON with the per-task losses and the mean ``merged / own`` ratio.
 
     python tools/bench_merge.py outputs/demo/mini/topic/5shot/seed0 [--batches 4] [--refit-steps 150 --refit-lr 3e-3]
-        [--episodes 5 [--tasks UnstackCube]]
+        [--episodes 5 [--tasks UnstackCube]] [--fit]
 """
 
 from __future__ import annotations
@@ -43,6 +50,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_stage2 import load_run, run_evaluator  # noqa: E402
 
 SHARES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+# the key-pose head's parameters every template shares, by what they decide (KeyPoseHead)
+SHARED_GROUPS = {"frame_pointer": ("frame_query", "frame_key", "world_key", "aligned_key"),
+                 "anchor_pointer": ("anchor_query", "anchor_key", "tcp_anchor_key"),
+                 "trunk": ("trunk",), "template_logits": ("proto_logits",)}
+FIT_POS = 0.02  # m: a predicted key pose this close to the demo's, with its gripper command, fits it
 
 
 def merge_losses(strategy, stream, batches: int = 4, batch_size: int = 256, refit_steps: int = 0,
@@ -113,6 +125,75 @@ def merge_losses(strategy, stream, batches: int = 4, batch_size: int = 256, refi
     return out
 
 
+def _with_group(weights, source, group: str):
+    """``weights`` with the parameters of ``SHARED_GROUPS[group]`` taken from ``source``
+    (a template's own rows too: they are those of the task's own session either way)."""
+    flat, other = weights.flatten_keys(".").clone(), source.flatten_keys(".")
+    for name in flat.keys():
+        if name.split(".")[3] in SHARED_GROUPS[group]:  # module.<head index>.module.<its parameter>...
+            flat[name] = other[name].clone()
+    return flat.unflatten_keys(".")
+
+
+def heldout_samples(stream, task, session: int):
+    """The samples of ``task``'s pool demos that its ``session`` did not draw (``None``
+    where the pool holds only the shots), with the stream's own targets."""
+    from topic_rl.data.buffers import TaskReplayBuffer, draw_shots, select_episodes
+    from topic_rl.data.generate import demo_entry
+    from topic_rl.data.store import load_demos
+
+    drawn = set(draw_shots(task.num_demos, stream.shots, stream.seed, session))
+    rest = [e for e in range(task.num_demos) if e not in drawn]
+    if not rest:
+        return None
+    demos = select_episodes(load_demos(demo_entry(task, stream.root)), rest)
+    return TaskReplayBuffer(demos, horizon=stream.buffers.horizon, instruction=task.instruction_id,
+                            action_dim=stream.buffers.action_dim, name=task.name,
+                            keyframe_rule=task.keyframes)[:]
+
+
+@torch.no_grad()
+def keypose_fit(strategy, stream) -> dict[str, dict[str, dict[str, float]]]:
+    """Per incremental task seen: ``{samples: {head: {fit, gripper}}}`` (module docstring)."""
+    from topic_rl.modules.keypose_head import KeyPoseHead, pose_distance
+    from topic_rl.modules.policy import split_at_head
+
+    front, in_keys, head = split_at_head(strategy._task_policy().eval(), KeyPoseHead, "bench_merge --fit")
+    policy = strategy.policy.eval()
+
+    def fit(weights, samples) -> dict[str, float]:
+        with weights.to_module(policy):
+            td = front(samples.clone())
+            pred = head(*(td.get(k) for k in in_keys))[..., 0, :]
+        target = td.get("action_chunk")[..., 0, :].float()
+        near = pose_distance(pred[..., :7], target[..., :7])[0] < FIT_POS
+        grip = (pred[..., 7] > 0) == (target[..., 7] > 0)
+        return {"fit": round((near & grip).float().mean().item(), 3), "gripper": round(grip.float().mean().item(), 3)}
+
+    out = {}
+    for index in range(1, strategy.sessions_done):
+        session = stream.session(index)
+        for task in session.new_tasks:
+            slot = strategy.slots[task.name]
+
+            def acting(weights, slot=slot):
+                return strategy._with_templates(weights, strategy.slot_templates[slot]) if strategy.slot_templates else weights
+
+            own, merged = strategy.graph.weights[slot], strategy.slot_weights[slot]
+            heads = {"own": own, "merged": merged}
+            if not strategy.task_heads:
+                heads["latest"] = strategy.current
+                heads.update({f"latest+{g}": _with_group(strategy.current, merged, g) for g in SHARED_GROUPS})
+            parts = {"shots": session.partition.task_buffer(task.name)[:],
+                     "heldout": heldout_samples(stream, task, index)}
+            out[task.name] = {label: {name: fit(acting(w), samples) for name, w in heads.items()}
+                              for label, samples in parts.items() if samples is not None}
+            for label, rows in out[task.name].items():
+                print(f"fit {task.name} {label}: " + "  ".join(f"{k} {v['fit']:.2f}/{v['gripper']:.2f}"
+                                                              for k, v in rows.items()), flush=True)
+    return out
+
+
 def merge_success(strategy, evaluator, names: list[str] | None = None) -> dict[str, dict[str, float]]:
     """Success of each incremental task (``names``: those only) over ``evaluator``'s episodes
     (``bench_stage2.run_evaluator``), acting with its prompts and its own ``W_j`` (``own``) or
@@ -148,6 +229,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=0,
                         help="also roll out each incremental task under own and merged (0: no rollouts)")
     parser.add_argument("--tasks", default=None, help="comma-separated incremental tasks to roll out (default: all)")
+    parser.add_argument("--fit", action="store_true", help="also each head's key-pose fit on the shots and held-out demos")
     args = parser.parse_args()
     torch.set_num_threads(1)
     strategy, stream = load_run(args.run)
@@ -160,6 +242,12 @@ def main() -> None:
     if args.refit_steps:
         out.update(refit_steps=args.refit_steps, refit_lr=args.refit_lr or strategy.session_cfg.lr,
                    refit_over_own=round(sum(r["refit"] / r["own"] for r in losses.values()) / len(losses), 3))
+    if args.fit:
+        from topic_rl.fsail.stream import FSAILStream
+
+        fresh = FSAILStream(stream.suite, stream.shots, seed=stream.seed, horizon=stream.buffers.horizon,
+                            wordings=stream.wordings, root=stream.root)  # merge_losses opened the first
+        out["fit"] = keypose_fit(strategy, fresh)
     if args.episodes:
         out["success"] = merge_success(strategy, run_evaluator(args.run, args.episodes),
                                        args.tasks.split(",") if args.tasks else None)

@@ -120,3 +120,31 @@ def test_topic_base_tasks_after_session_0_act_with_w_base_or_their_own_head(tiny
         assert torch.equal(out["action_chunk"], served(obs.clone())["action_chunk"]), task.name
         # stage 2 moved the task's head away from W_base: the two readings act differently
         assert not torch.equal(out["action_chunk"], other(obs.clone())["action_chunk"]), task.name
+
+
+def test_bench_merge_fit_scores_each_head_on_shots_and_held_out_demos(tiny_suite, demo_cache, encoder):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "bench_merge.py"
+    spec = importlib.util.spec_from_file_location("bench_merge", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    strategy = _strategy(tiny_suite, encoder, refit_steps=10)
+    _run(strategy, tiny_suite, demo_cache)
+    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1), root=demo_cache)
+    fit = bench.keypose_fit(strategy, stream)
+    assert list(fit) == ["PickCube"] and set(fit["PickCube"]) == {"shots", "heldout"}  # a pool of 2, 1 shot
+    for rows in fit["PickCube"].values():
+        assert set(rows) == {"own", "merged", "latest", *(f"latest+{g}" for g in bench.SHARED_GROUPS)}
+        assert all(0 <= r["fit"] <= r["gripper"] <= 1 for r in rows.values())
+        # one incremental session: the latest head is its merge, whatever group is taken back from it
+        assert all(r == rows["merged"] for name, r in rows.items() if name.startswith("latest"))
+    # a group taken back replaces exactly its own parameters
+    own, merged = strategy.graph.weights[strategy.slots["PickCube"]], strategy.slot_weights[strategy.slots["PickCube"]]
+    mixed = bench._with_group(merged, own, "frame_pointer").flatten_keys(".")
+    for name, value in mixed.items():
+        source = own if name.split(".")[3] in bench.SHARED_GROUPS["frame_pointer"] else merged
+        assert torch.equal(value, source.flatten_keys(".")[name]), name
+    assert any(not torch.equal(mixed[n], merged.flatten_keys(".")[n]) for n in mixed.keys() if "frame_query" in n)

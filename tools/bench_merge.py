@@ -82,23 +82,18 @@ def merge_losses(strategy, stream, batches: int = 4, batch_size: int = 256, refi
 
             base, own, merged = strategy.w_base, strategy.graph.weights[slot], strategy.slot_weights[slot]
 
-            def acting(weights, slot=slot):  # with the templates the task may choose (own templates)
-                if not strategy.slot_templates:
-                    return weights
-                return strategy._with_templates(weights, strategy.slot_templates[slot])
-
             row = {}
-            with acting(base).to_module(policy):
+            with acting_as(strategy, base, slot).to_module(policy):
                 row["plain"], row["prompts"] = loss(policy), loss(module)
-            with acting(own).to_module(policy):
+            with acting_as(strategy, own, slot).to_module(policy):
                 row["own"] = loss(module)
-            with acting(merged).to_module(policy):
+            with acting_as(strategy, merged, slot).to_module(policy):
                 row["merged"] = loss(module)
             if not strategy.task_heads:
-                with acting(strategy.current).to_module(policy):
+                with acting_as(strategy, strategy.current, slot).to_module(policy):
                     row["latest"] = loss(module)
             for a in SHARES:
-                with acting(base + a * (own - base)).to_module(policy):
+                with acting_as(strategy, base + a * (own - base), slot).to_module(policy):
                     row[f"share_{a:.1f}"] = loss(module)
             if refit_steps:
                 params = strategy.prompts.task_parameters(slot)
@@ -123,6 +118,12 @@ def merge_losses(strategy, stream, batches: int = 4, batch_size: int = 256, refi
             out[task.name] = {k: round(v, 4) for k, v in row.items()}
             print(f"{task.name:18s} " + "  ".join(f"{k} {v:.3f}" for k, v in out[task.name].items()), flush=True)
     return out
+
+
+def acting_as(strategy, weights, slot: int):
+    """``weights`` acting with the templates prompt slot ``slot``'s task may choose (those
+    seeded by its session's end, with own templates; ``weights`` as they are otherwise)."""
+    return strategy._with_templates(weights, strategy.slot_templates[slot]) if strategy.slot_templates else weights
 
 
 def _with_group(weights, source, group: str):
@@ -176,9 +177,6 @@ def keypose_fit(strategy, stream) -> dict[str, dict[str, dict[str, float]]]:
         for task in session.new_tasks:
             slot = strategy.slots[task.name]
 
-            def acting(weights, slot=slot):
-                return strategy._with_templates(weights, strategy.slot_templates[slot]) if strategy.slot_templates else weights
-
             own, merged = strategy.graph.weights[slot], strategy.slot_weights[slot]
             heads = {"own": own, "merged": merged}
             if not strategy.task_heads:
@@ -186,7 +184,7 @@ def keypose_fit(strategy, stream) -> dict[str, dict[str, dict[str, float]]]:
                 heads.update({f"latest+{g}": _with_group(strategy.current, merged, g) for g in SHARED_GROUPS})
             parts = {"shots": session.partition.task_buffer(task.name)[:],
                      "heldout": heldout_samples(stream, task, index)}
-            out[task.name] = {label: {name: fit(acting(w), samples) for name, w in heads.items()}
+            out[task.name] = {label: {name: fit(acting_as(strategy, w, slot), samples) for name, w in heads.items()}
                               for label, samples in parts.items() if samples is not None}
             for label, rows in out[task.name].items():
                 print(f"fit {task.name} {label}: " + "  ".join(f"{k} {v['fit']:.2f}/{v['gripper']:.2f}"
@@ -206,14 +204,11 @@ def merge_success(strategy, evaluator, names: list[str] | None = None) -> dict[s
         raise SystemExit(f"--tasks {','.join(names)}: the checkpoint's incremental tasks are "
                          f"{', '.join(t.name for t in incremental)}")
 
-    def acting(weights, slot):
-        return strategy._with_templates(weights, strategy.slot_templates[slot]) if strategy.slot_templates else weights
-
     out = {"own": {}, "merged": {}}
     for task in tasks:
         slot = strategy.slots[task.name]
         for label, head in (("own", strategy.graph.weights[slot]), ("merged", strategy.slot_weights[slot])):
-            heads = [acting(head if s == slot else w, s) for s, w in enumerate(strategy.slot_weights)]
+            heads = [acting_as(strategy, head if s == slot else w, s) for s, w in enumerate(strategy.slot_weights)]
             rate = evaluator.evaluate(strategy.policy_with(heads), [task], identify=strategy.identify)[task.name]
             out[label][task.name] = round(float(rate.mean()), 4)
         print(f"success {task.name}: own {out['own'][task.name]}  merged {out['merged'][task.name]}", flush=True)

@@ -77,6 +77,9 @@ def main(argv=None) -> int:
                              "(repeatable)")
     parser.add_argument("--object-shift", type=float, default=0.0,
                         help="each object's own random shift in training (metres; BCConfig.object_shift)")
+    parser.add_argument("--gripper-weight", type=float, default=None,
+                        help="a wrong gripper's cost in KeyPoseLoss (default: the recipes' "
+                             "session.gripper_weight with --base-policy, as a session trains; 1 from scratch)")
     parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
     parser.add_argument("--base-policy", default=None,
                         help="a base session's policy.pt (a grid's shared base, or recipes/base.py's "
@@ -133,11 +136,13 @@ def main(argv=None) -> int:
         fit_normalization(policy, part, encoder, actions=False)
     elif not args.load_policy:
         fit_normalization(policy, part, encoder, actions=True)
+    gripper_weight = (args.gripper_weight if args.gripper_weight is not None
+                      else cfg.session.gripper_weight if args.base_policy else BCConfig.gripper_weight)
     t0 = time.time()
     if not args.load_policy:
         BCTrainer(policy, BCConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                    warmup_steps=args.warmup, object_shift=args.object_shift,
-                                   progress=False)).fit(part)
+                                   gripper_weight=gripper_weight, progress=False)).fit(part)
     train_s = time.time() - t0
     if args.save_policy and not args.load_policy:
         Path(args.save_policy).parent.mkdir(parents=True, exist_ok=True)
@@ -151,7 +156,7 @@ def main(argv=None) -> int:
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "steps": args.steps,
            "policy": OmegaConf.to_container(cfg.policy, resolve=True), "overrides": policy_overrides(args),
-           "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "wordings": args.wordings,
+           "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "gripper_weight": gripper_weight, "wordings": args.wordings,
            "refine_held": args.refine_held, "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")

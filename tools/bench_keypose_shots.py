@@ -80,6 +80,9 @@ def main(argv=None) -> int:
     parser.add_argument("--gripper-weight", type=float, default=None,
                         help="a wrong gripper's cost in KeyPoseLoss (default: the recipes' "
                              "session.gripper_weight with --base-policy, as a session trains; 1 from scratch)")
+    parser.add_argument("--weights", default="all", choices=["head", "head+last_block", "all"],
+                        help="which weights train (the rest stay frozen): all, as fine-tuning's session; "
+                             "head, the W that TOPIC, TSP and S-Prompts train on the frozen encoder")
     parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
     parser.add_argument("--base-policy", default=None,
                         help="a base session's policy.pt (a grid's shared base, or recipes/base.py's "
@@ -109,6 +112,7 @@ def main(argv=None) -> int:
     from topic_rl.data.store import load_demos
     from topic_rl.envs import load_suite
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.modules.policy import policy_weight_names
     from topic_rl.modules.text import FrozenTextEncoder
 
     torch.set_num_threads(1)
@@ -136,6 +140,9 @@ def main(argv=None) -> int:
         fit_normalization(policy, part, encoder, actions=False)
     elif not args.load_policy:
         fit_normalization(policy, part, encoder, actions=True)
+    trained = set(policy_weight_names(policy, args.weights))
+    for name, param in policy.named_parameters():
+        param.requires_grad_(name in trained)
     gripper_weight = (args.gripper_weight if args.gripper_weight is not None
                       else cfg.session.gripper_weight if args.base_policy else BCConfig.gripper_weight)
     t0 = time.time()
@@ -156,7 +163,7 @@ def main(argv=None) -> int:
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "steps": args.steps,
            "policy": OmegaConf.to_container(cfg.policy, resolve=True), "overrides": policy_overrides(args),
-           "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "gripper_weight": gripper_weight, "wordings": args.wordings,
+           "base_policy": bool(args.base_policy), "load_policy": bool(args.load_policy), "lr": args.lr, "object_shift": args.object_shift, "gripper_weight": gripper_weight, "weights": args.weights, "wordings": args.wordings,
            "refine_held": args.refine_held, "shot_seed": args.shot_seed, "demos": episodes, "seed": args.seed, "success": round(success, 4), "episodes": args.episodes, "train_s": round(train_s, 1),
            "eval_s": round(time.time() - t0, 1)}
     print(f"{task.name}: {args.shots} demos, {args.steps} steps: success {success:.2f} over {args.episodes} episodes")

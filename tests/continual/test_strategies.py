@@ -157,29 +157,10 @@ def test_topic_task_heads_keep_each_tasks_policy_after_its_session(tiny_suite, d
     assert torch.equal(again.eval_policy()(base_obs.clone())["action_chunk"], after_base)
 
 
-def test_topic_incremental_task_heads_keep_each_new_tasks_head_and_share_the_base_tasks(tiny_suite, demo_cache,
-                                                                                        encoder):
-    strategy = _strategy("topic", tiny_suite, encoder, stage2_steps=10, task_heads="incremental")
-    for session in _sessions(strategy, tiny_suite, demo_cache):
-        obs = session.partition.sample(8).tensordicts[0].clone()
-        if session.index == 0:
-            base_obs = obs
-    new_obs = obs
-    assert strategy.base_slots == 2 and strategy.describe()["task_heads"] == "incremental"
-    shared = strategy.policy_with(strategy.current)
-    policy = strategy.eval_policy()
-    for td in (base_obs, new_obs):  # after the new task's own session both act with its merge
-        assert torch.equal(policy(td.clone())["action_chunk"], shared(td.clone())["action_chunk"])
-    before = policy(new_obs.clone())["action_chunk"]
-    # a later session's merge moves the shared head: the base tasks follow it, the new task keeps its own
-    strategy.current = strategy.current.apply(lambda w: w * 0.5)
-    policy, moved = strategy.eval_policy(), strategy.policy_with(strategy.current)
-    assert torch.equal(policy(base_obs.clone())["action_chunk"], moved(base_obs.clone())["action_chunk"])
-    assert not torch.equal(policy(base_obs.clone())["action_chunk"], shared(base_obs.clone())["action_chunk"])
-    assert torch.equal(policy(new_obs.clone())["action_chunk"], before)
-    again = _strategy("topic", tiny_suite, encoder, stage2_steps=10, task_heads="incremental")
-    again.load_state_dict(strategy.state_dict())
-    assert torch.equal(again.eval_policy()(new_obs.clone())["action_chunk"], before)
+def test_topic_refuses_a_removed_or_unknown_task_heads_value_by_name(tiny_suite, encoder):
+    # "incremental" (each new task's own head, the base tasks sharing one) measured no gain
+    with pytest.raises(ValueError, match="task_heads=incremental was removed.*gripper-weight.md"):
+        _strategy("topic", tiny_suite, encoder, task_heads="incremental")
     with pytest.raises(ValueError, match="method.options.task_heads must be one of"):
         _strategy("topic", tiny_suite, encoder, task_heads="base")
 

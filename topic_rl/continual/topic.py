@@ -23,9 +23,6 @@ instruction (its suite wordings registered) and the observation's layout
 session it was learned: ``W_i`` for a base task, the merge ``W_hat_j`` (``topic``) or ``W_j``
 (``tsp``) for an incremental one. The instruction lookup that picks a task's prompts picks its
 head too, so with R frozen a seen task's policy never changes after its session.
-``task_heads="incremental"`` keeps them for the incremental tasks only: the base tasks act with
-the shared head, as by default (a later merge moves the shared frame pointer that an earlier
-new task's templates rely on: BENCHMARKS.md, "`make demo`").
 
 "Head" above is W of ``weight_scope`` (SPEC 3): ``"head"`` (default), ``"head+last_block"``
 (also the MVTE's last block) or ``"all"`` (every policy parameter; R is then empty). Every
@@ -96,7 +93,7 @@ from topic_rl.modules.tsp import (
 )
 
 TASK_KEY = "task_index"
-TASK_HEADS = (False, True, "incremental")
+TASK_HEADS = (False, True)
 
 
 class TSP(Strategy):
@@ -108,8 +105,7 @@ class TSP(Strategy):
         stage2_steps: BC steps per base task in stage 2 (default: the session settings').
         descriptor_samples: samples the node descriptor is averaged over.
         lambda1, lambda2, relation, temperature, ces_normalize: CES settings (``topic`` only).
-        task_heads: keep one head per seen task instead of one shared head (``True``), or per
-            incremental task, the base tasks sharing one (``"incremental"``; module docstring).
+        task_heads: keep one head per seen task instead of one shared head (module docstring).
         weight_scope: which parameters are a task's W: ``"head"`` | ``"head+last_block"`` |
             ``"all"`` (module docstring).
         prompt_attention: ``"full"`` | ``"read_only"``: whether the language and observation
@@ -132,7 +128,7 @@ class TSP(Strategy):
     def __init__(self, policy, encoder, *, num_prompts: int = 5, projection: str = "avg",
                  stage2_steps: int | None = None, descriptor_samples: int = 512,
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
-                 temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool | str = False,
+                 temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
                  weight_scope: str = "head",
                  prompt_attention: str = "full", prompt_gate: bool = False, base_prompts: bool = False,
                  lookup_margin: float = 0.0, own_templates: bool = True, refit_steps: int | None = None,
@@ -155,10 +151,13 @@ class TSP(Strategy):
         self.slots: dict[str, int] = {}
         self.w_base: TensorDict | None = None
         self.current: TensorDict | None = None  # the head every seen task uses (session >= 1)
+        if task_heads == "incremental":  # removed 2026-12-24: no gain on mini or fsail15
+            raise ValueError("method.options.task_heads=incremental was removed on 2026-12-24 after it "
+                             "measured no gain (docs/experiments/2026-12-24-gripper-weight.md); "
+                             "use false or true")
         if task_heads not in TASK_HEADS:
             raise ValueError(f"method.options.task_heads must be one of {TASK_HEADS}, got {task_heads!r}")
         self.task_heads = task_heads
-        self.base_slots: int | None = None  # prompt slots of the base tasks (set at the end of session 0)
         self.weight_scope = weight_scope
         self.weight_names = policy_weight_names(policy, weight_scope)
         self.slot_weights: list[TensorDict] = []  # per prompt slot: the W the task ended its session with
@@ -296,7 +295,6 @@ class TSP(Strategy):
             self.fusion.requires_grad_(False)
             self.current = self.w_base.clone()
             self.slot_weights = [w.clone() for w in self.graph.weights]
-            self.base_slots = len(self.slot_weights)
             self.slot_templates = [used.clone() for _ in self.graph.weights] if used is not None else []
         else:
             owned = self.own_templates and used is not None
@@ -382,10 +380,8 @@ class TSP(Strategy):
     def served_heads(self) -> list[TensorDict] | TensorDict:
         """The W each prompt slot acts with (module docstring): one per slot, or the one every
         slot shares."""
-        if self.task_heads is True or self.current is None:  # each seen task its own W
+        if self.task_heads or self.current is None:  # each seen task its own W
             return list(self.slot_weights)
-        if self.task_heads == "incremental":
-            return [self.current if slot < self.base_slots else w for slot, w in enumerate(self.slot_weights)]
         return self.current
 
     def eval_policy(self) -> nn.Module:
@@ -424,7 +420,7 @@ class TSP(Strategy):
                 "current": None if self.current is None else self.current.to_dict(),
                 "slot_weights": [w.to_dict() for w in self.slot_weights],
                 "template_session": self.template_session, "slot_templates": list(self.slot_templates),
-                "base_slots": self.base_slots, "sessions_done": self.sessions_done}
+                "sessions_done": self.sessions_done}
 
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
@@ -438,11 +434,6 @@ class TSP(Strategy):
         self.slot_weights = [TensorDict(w, []) for w in state["slot_weights"]]
         self.template_session = state.get("template_session")  # absent in checkpoints before own templates
         self.slot_templates = list(state.get("slot_templates", []))
-        # absent before 2026-12-24 noon: every base task's node joined in session 0, before any other
-        self.base_slots = state.get("base_slots", len(self.slot_weights) if self.sessions_done == 1 else None)
-        if self.task_heads == "incremental" and self.sessions_done and self.base_slots is None:
-            raise ValueError("this checkpoint does not say which prompt slots are the base tasks'; "
-                             "resume it with method.options.task_heads=false or true")
         self.sessions_done = int(state["sessions_done"])
         if self.sessions_done:
             self._freeze_backbone()

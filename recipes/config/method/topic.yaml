@@ -10,7 +10,7 @@ options:
   relation: similarity   # s_ij: similarity | distance | softmax
   temperature: 0.1       # softmax relation only
   ces_normalize: false   # true: divide the merge by its coefficient sum (ours; the paper's is unnormalised)
-  task_heads: false      # true: each seen task keeps the head of its own session; incremental: each new task does, the base tasks share one (ours; the paper shares one)
+  task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
   weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)
   prompt_attention: full # full | read_only: whether language/observation tokens attend to the prompts (ours)
   prompt_gate: false     # true: per-task gate g on X_hat + g * h(P_hat), starting at zero (ours)

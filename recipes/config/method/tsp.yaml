@@ -5,7 +5,7 @@ options:
   projection: avg        # h: avg | linear | mlp (paper Table 6)
   stage2_steps: null     # BC steps per base task in stage 2 (null: session.steps)
   descriptor_samples: 512
-  task_heads: false      # true: each seen task keeps the head of its own session; incremental: each new task does, the base tasks share one (ours; the paper shares one)
+  task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
   weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)
   prompt_attention: full # full | read_only: whether language/observation tokens attend to the prompts (ours)
   prompt_gate: false     # true: per-task gate g on X_hat + g * h(P_hat), starting at zero (ours)

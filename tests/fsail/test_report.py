@@ -43,6 +43,12 @@ def test_tables_and_files(tmp_path):
     assert summary["finetune"]["new_task_acc"][0] == pytest.approx(0.3)
     assert summary["finetune"]["base_final_acc"][0] == pytest.approx((0.1 + 0.1) / 2)
     assert "New tasks, in their session" in md and "| 30.0 ± 10.0 | 10.0 ± 0.0 |" in md
+    # replay and joint ran one seed: their rows say so and carry no spread (a ± 0.0 would read as agreement)
+    assert "| Method | Seeds | 0 |" in md and "| finetune | 2 | 65.0 ± 5.0 |" in md
+    replay_row = next(line for line in md.splitlines() if line.startswith("| replay |"))
+    assert replay_row.startswith("| replay | 1 | 70.0 | 40.0 |") and "±" not in replay_row
+    one_seed = session_table({m: summary[m] for m in ("replay", "joint")}, "t")
+    assert "Seeds" not in one_seed and "±" not in one_seed
     tex = session_table(summary, "t", latex=True)
     assert "\\begin{tabular}" in tex and "$\\pm$" in tex
     per_task = task_table(runs[:2], "t")

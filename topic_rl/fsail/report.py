@@ -116,22 +116,25 @@ def _pm(ms: tuple[float, float], latex: bool = False) -> str:
 
 def session_table(summary: dict, title: str, baseline: str = "finetune", latex: bool = False) -> str:
     """Methods x sessions, Average Acc., Final Improv. (percent; ± std over training seeds,
-    left out where every method has a single seed), then the two numbers Average Acc. hides:
-    the new tasks in the session that brought them, and the base tasks after the last one."""
+    left out for a method with a single seed), then the two numbers Average Acc. hides: the
+    new tasks in the session that brought them, and the base tasks after the last one. Where
+    the methods ran different numbers of seeds, a column says how many each ran."""
     methods = _order(summary)
-    single = all(len(s["seeds"]) == 1 for s in summary.values())
-    pm = (lambda v, latex=False: _pct(v[0])) if single else _pm  # noqa: E731
+    counts = {m: len(summary[m]["seeds"]) for m in methods}
+    mixed = len(set(counts.values())) > 1
     sessions = max(len(s["per_session"]) for s in summary.values())
-    header = ["Method", *[str(t) for t in range(sessions)], "Average Acc.", f"Final Improv. (vs {baseline})",
-              "New tasks, in their session", "Base tasks, at the end"]
+    header = ["Method", *(["Seeds"] if mixed else []), *[str(t) for t in range(sessions)], "Average Acc.",
+              f"Final Improv. (vs {baseline})", "New tasks, in their session", "Base tasks, at the end"]
     rows = []
     for m in methods:
         s = summary[m]
+        pm = _pm if counts[m] > 1 else (lambda v, latex=False: _pct(v[0]))  # noqa: E731  (one seed: no spread)
         label = f"{m} (reference: {REFERENCE_LABELS.get(m, 'not continual')})" if s["reference"] else m
         improv = s.get("final_improv")
         improv_s = "–" if improv is None or m == baseline or s["reference"] else f"{100 * improv:+.1f}"
-        rows.append([label, *[pm(v, latex) for v in s["per_session"]], pm(s["average_acc"], latex), improv_s,
-                     pm(s["new_task_acc"], latex), pm(s["base_final_acc"], latex)])
+        rows.append([label, *([str(counts[m])] if mixed else []), *[pm(v, latex) for v in s["per_session"]],
+                     pm(s["average_acc"], latex), improv_s, pm(s["new_task_acc"], latex),
+                     pm(s["base_final_acc"], latex)])
     return _render(header, rows, title, latex)
 
 

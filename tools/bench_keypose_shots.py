@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 import topic_rl  # noqa: E402,F401  (Vulkan before sapien)
+from topic_rl.modules.policy import WEIGHT_SCOPES, policy_weight_names  # noqa: E402
 
 
 def policy_overrides(args) -> list[str]:
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
     parser.add_argument("--gripper-weight", type=float, default=None,
                         help="a wrong gripper's cost in KeyPoseLoss (default: the recipes' "
                              "session.gripper_weight with --base-policy, as a session trains; 1 from scratch)")
-    parser.add_argument("--weights", default="all", choices=["head", "head+last_block", "all"],
+    parser.add_argument("--weights", default="all", choices=WEIGHT_SCOPES,
                         help="which weights train (the rest stay frozen): all, as fine-tuning's session; "
                              "head, the W that TOPIC, TSP and S-Prompts train on the frozen encoder")
     parser.add_argument("--warmup", type=int, default=50, help="warm-up steps")
@@ -112,7 +113,6 @@ def main(argv=None) -> int:
     from topic_rl.data.store import load_demos
     from topic_rl.envs import load_suite
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
-    from topic_rl.modules.policy import policy_weight_names
     from topic_rl.modules.text import FrozenTextEncoder
 
     torch.set_num_threads(1)

@@ -6,13 +6,12 @@ Loads a finished (or checkpointed) ``tsp``/``topic`` run folder (``results.json`
 fixed batches of that task's demos under four policies:
 
 - ``plain``: the base policy, no prompts (``W_base``);
-- ``fresh``: fresh prompts (the stage's starting point: random, gate at zero) and ``W_base``;
+- ``fresh``: fresh prompts (the stage's starting point: random) and ``W_base``;
 - ``prompts``: the task's trained prompts with ``W_base``;
 - ``own``: the task's trained prompts with its own stage-2 ``W_i`` (what session 0 evaluates);
 - ``shared`` (from a checkpoint after session 1 on, one shared head): the task's prompts with
-  the head every seen task acts with at that checkpoint (``topic``: the CES merge);
+  the head every seen task acts with at that checkpoint (``topic``: the CES merge).
 
-and, with gated prompts, ``gate_abs_mean``: the mean ``|g|`` of the task's trained gate.
 ``--episodes N`` also rolls out every base task (its run's evaluation seeds and settings, the
 base session's templates) with its prompts under ``own`` (each base task its own ``W_i``: what
 session 0 served before 2026-12-24) and under ``prompts`` (``W_base``: what it serves since):
@@ -122,8 +121,6 @@ def stage2_losses(strategy, stream, batches: int = 4, batch_size: int = 256) -> 
             row["plain"] = loss(policy)
             row["prompts"] = loss(module)
             params[0].copy_(torch.randn_like(params[0]) * strategy.prompts.table.init_std)
-            for gate in params[1:]:
-                gate.zero_()
             row["fresh"] = loss(module)
             for p, value in zip(params, trained):
                 p.copy_(value)
@@ -132,8 +129,6 @@ def stage2_losses(strategy, stream, batches: int = 4, batch_size: int = 256) -> 
         if strategy.sessions_done > 1 and not strategy.task_heads:
             with strategy.current.to_module(policy):
                 row["shared"] = loss(module)
-        if len(params) > 1:  # gated prompts: how far the gate moved from zero
-            row["gate_abs_mean"] = params[1].abs().mean().item()
         out[task.name] = {k: round(v, 5) for k, v in row.items()}
         print(f"{task.name:18s} " + "  ".join(f"{k} {v:.4f}" for k, v in out[task.name].items()), flush=True)
     return out

@@ -198,27 +198,10 @@ def test_topic_weight_scope_head_and_last_block_trains_and_merges_the_block(tiny
     assert torch.equal(again.eval_policy()(obs.clone())["action_chunk"], out)
 
 
-def test_tsp_gated_read_only_prompts_start_a_task_at_the_policy_without_prompts(tiny_suite, demo_cache, encoder):
-    options = dict(stage2_steps=10, task_heads=True, prompt_attention="read_only", prompt_gate=True)
-    strategy = _strategy("tsp", tiny_suite, encoder, **options)
-    for session in _sessions(strategy, tiny_suite, demo_cache):
-        if session.index == 0:
-            obs = session.partition.sample(8).tensordicts[0].clone()  # PushCube's
-    slot = strategy.slots["PushCube"]
-    prompt, gate = strategy.prompts.task_parameters(slot)
-    assert gate.abs().sum() > 0  # stage 2 trained the gate with the prompts
-    assert strategy.describe()["prompt_attention"] == "read_only" and strategy.describe()["prompt_gate"]
-    trained = strategy.eval_policy()(obs.clone())["action_chunk"]
-    again = _strategy("tsp", tiny_suite, encoder, **options)
-    again.load_state_dict(strategy.state_dict())
-    assert torch.equal(again.eval_policy()(obs.clone())["action_chunk"], trained)
-    # with its gate at zero (as a task starts), the task acts exactly as the plain policy with its W
-    with torch.no_grad():
-        gate.zero_()
-    with strategy.slot_weights[slot].to_module(strategy.policy):
-        plain = strategy.policy(obs.clone())["action_chunk"]
-    assert torch.allclose(strategy.eval_policy()(obs.clone())["action_chunk"], plain, atol=1e-5)
-    assert "prompt_gate" not in _strategy("tsp", tiny_suite, encoder).describe()  # older runs still resume
+@pytest.mark.parametrize("option", ["prompt_attention", "prompt_gate"])
+def test_tsp_refuses_the_removed_gated_read_only_prompts_by_name(tiny_suite, encoder, option):
+    with pytest.raises(ValueError, match=f"{option} was removed.*refit-steps.md"):
+        _strategy("tsp", tiny_suite, encoder, **{option: "read_only"})
 
 
 def test_tsp_base_prompts_are_trained_in_stage_one_and_seed_new_tasks(tiny_suite, demo_cache, encoder):

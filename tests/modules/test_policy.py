@@ -131,23 +131,6 @@ def test_prompt_tokens_change_the_output():
     assert plain.shape == prompted.shape and not torch.allclose(plain, prompted)
 
 
-def test_read_only_prompts_leave_the_other_tokens_exactly_as_without_prompts():
-    torch.manual_seed(0)
-    mvte = MultiViewTransformer(width=16, depth=2, heads=2, prompt_attention="read_only")
-    lang, obs = torch.randn(2, 3, 16), torch.randn(2, 4, 16)
-    m, k = torch.ones(2, 3, dtype=torch.bool), torch.ones(2, 4, dtype=torch.bool)
-    m[1, 2] = False  # with padding too
-    plain, _, _ = mvte(lang, m, obs, k)
-    prompted, _, p_hat = mvte(lang, m, obs, k, prompts=torch.randn(2, 5, 16))
-    assert torch.allclose(plain, prompted, atol=1e-6)
-    _, _, p_hat_other_obs = mvte(lang, m, obs + 1.0, k, prompts=torch.randn(2, 5, 16))
-    assert not torch.allclose(p_hat, p_hat_other_obs)  # the prompts still read the observation
-    mvte.prompt_attention = "full"
-    assert not torch.allclose(mvte(lang, m, obs, k, prompts=torch.randn(2, 5, 16))[0], plain)
-    with pytest.raises(ValueError, match="prompt_attention must be one of"):
-        mvte.prompt_attention = "none"
-
-
 def test_padding_is_ignored():
     torch.manual_seed(0)
     mvte = MultiViewTransformer(width=16, depth=1, heads=2).eval()

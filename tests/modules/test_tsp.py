@@ -4,7 +4,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 
 from topic_rl.envs import load_suite
-from topic_rl.modules.policy import make_policy, policy_encoder
+from topic_rl.modules.policy import make_policy
 from topic_rl.modules.text import FrozenTextEncoder
 from topic_rl.modules.tsp import (
     InstructionTaskLookup,
@@ -56,35 +56,14 @@ def test_prompts_change_the_output_and_removing_them_gives_the_plain_policy(enco
     assert torch.equal(policy(batch.clone())["action_chunk"], plain)
 
 
-def test_gated_read_only_prompts_start_at_the_plain_policy_and_train_their_gate(encoder):
-    torch.manual_seed(0)
-    policy = make_policy(INSTRUCTIONS, encoder, [("agent", "qpos"), ("extra", "tcp_pose")], action_dim=7,
-                         horizon=4, width=32, depth=2)
-    policy_encoder(policy).prompt_attention = "read_only"
-    lookup = InstructionTaskLookup(INSTRUCTIONS, encoder)
-    prompts = TaskSpecificPrompts(num_prompts=5, width=32, gated=True)
-    for task in range(3):
-        lookup.register(prompts.add_task(), [task])
-    tsp_policy = add_task_prompts(policy, lookup, prompts, PromptFusion(32, 5, "avg", gated=True))
-    batch = _batch()
-    plain = policy(batch.clone())["action_chunk"]
-    out = tsp_policy(batch.clone())
-    assert out["prompt_gate"].shape == (4, 1, 32) and (out["prompt_gate"] == 0).all()
-    assert torch.allclose(out["action_chunk"], plain, atol=1e-5)  # fresh prompts: the plain policy
-    params = prompts.task_parameters(0)
-    assert [p.shape for p in params] == [(5, 32), (1, 32)]
-    out["action_chunk"].sum().backward()
-    assert params[1].grad.abs().sum() > 0  # the gate learns first (the prompts' gradient is zero at g = 0)
-    with torch.no_grad():
-        params[1].fill_(1.0)
-    moved = tsp_policy(batch.clone())["action_chunk"]
-    assert not torch.allclose(moved, plain)
-    batch_1 = _batch(instruction=1)  # task 1's gate is still zero
-    assert torch.allclose(tsp_policy(batch_1.clone())["action_chunk"], policy(batch_1.clone())["action_chunk"],
-                          atol=1e-5)
-    again = TaskSpecificPrompts(num_prompts=5, width=32, gated=True)
-    again.load_state_dict(prompts.state_dict())  # grows to the stored tasks
-    assert len(again.table) == 3 and torch.equal(again.task_parameters(0)[1], params[1])
+def test_task_prompts_load_grows_to_the_stored_tasks():
+    prompts = TaskSpecificPrompts(num_prompts=5, width=32)
+    for _ in range(3):
+        prompts.add_task()
+    assert [p.shape for p in prompts.task_parameters(0)] == [(5, 32)]
+    again = TaskSpecificPrompts(num_prompts=5, width=32)
+    again.load_state_dict(prompts.state_dict())
+    assert len(again.table) == 3 and torch.equal(again.task_parameters(2)[0], prompts.task_parameters(2)[0])
 
 
 def test_projection_kinds_and_fusion_broadcast():

@@ -45,13 +45,6 @@ new task's demos) are that task's own, as its prompts are, not a part of the sha
 - a task never chooses a template seeded after its session (``template_used`` is swapped
   per task, as PackNet does), so no other task acts differently because of them.
 
-``prompt_attention="read_only"`` with ``prompt_gate=True`` (ours; the paper does not say how
-prompts meet a trained encoder) makes a task's prompts start from the base policy's own
-function: the language and observation tokens do not attend to the prompts, and the prompts'
-contribution ``g ⊙ h(P_hat)`` has a per-task gate ``g`` starting at zero. By default (full
-attention, no gate) fresh prompts perturb the frozen encoder, whose base session never saw
-prompt tokens, and stage 2 first has to recover the base policy's loss (BENCHMARKS.md).
-
 ``base_prompts=True`` (ours; SPEC 4 trains the prompts from stage 2 on) gives the base tasks
 their prompts already in stage 1: R, ``W_base`` and every base task's prompts are trained
 together, so the encoder learns to read prompt tokens, stage 2 starts from trained prompts,
@@ -79,7 +72,6 @@ from topic_rl.modules.policy import (
     action_head,
     assign_weights,
     instructions_of,
-    policy_encoder,
     policy_weight_names,
     policy_width,
     weights_of,
@@ -94,6 +86,13 @@ from topic_rl.modules.tsp import (
 
 TASK_KEY = "task_index"
 TASK_HEADS = (False, True)
+# options measured no gain and removed; a command that still names one is told where the result is
+REMOVED_OPTIONS = {
+    "prompt_attention": "gated read-only prompts measured below full attention with key poses "
+                        "(mini 90.3 / 79.7 against 92.7 / 83.7 at 5 / 1 shots: "
+                        "docs/experiments/2026-12-24-refit-steps.md); leave it out",
+}
+REMOVED_OPTIONS["prompt_gate"] = REMOVED_OPTIONS["prompt_attention"]
 
 
 class TSP(Strategy):
@@ -108,9 +107,6 @@ class TSP(Strategy):
         task_heads: keep one head per seen task instead of one shared head (module docstring).
         weight_scope: which parameters are a task's W: ``"head"`` | ``"head+last_block"`` |
             ``"all"`` (module docstring).
-        prompt_attention: ``"full"`` | ``"read_only"``: whether the language and observation
-            tokens attend to the prompts (module docstring).
-        prompt_gate: a per-task gate on the prompts' contribution, starting at zero.
         base_prompts: train the base tasks' prompts in stage 1 too (module docstring).
         lookup_margin: the task lookup's margin rule (picks closer than this are counted as
             ambiguous in ``results.json``; 0: off).
@@ -129,19 +125,18 @@ class TSP(Strategy):
                  stage2_steps: int | None = None, descriptor_samples: int = 512,
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
                  temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
-                 weight_scope: str = "head",
-                 prompt_attention: str = "full", prompt_gate: bool = False, base_prompts: bool = False,
+                 weight_scope: str = "head", base_prompts: bool = False,
                  lookup_margin: float = 0.0, own_templates: bool = True, refit_steps: int | None = None,
                  refit_lr: float = 1e-3, **kwargs):
+        removed = sorted(REMOVED_OPTIONS.keys() & kwargs.keys())
+        if removed:
+            raise ValueError(f"method.options.{removed[0]} was removed: {REMOVED_OPTIONS[removed[0]]}")
         super().__init__(policy, encoder, **kwargs)
         require_positive(num_prompts=num_prompts, stage2_steps=stage2_steps, descriptor_samples=descriptor_samples)
         width = policy_width(policy)
         self.num_prompts, self.projection = num_prompts, projection
-        self.prompts = TaskSpecificPrompts(num_prompts, width, task_key=TASK_KEY, gated=prompt_gate)
-        self.fusion = PromptFusion(width, num_prompts, projection, gated=prompt_gate)
-        # the plain policy (no prompts) is unaffected by this setting
-        policy_encoder(policy).prompt_attention = prompt_attention
-        self.prompt_attention, self.prompt_gate = prompt_attention, prompt_gate
+        self.prompts = TaskSpecificPrompts(num_prompts, width, task_key=TASK_KEY)
+        self.fusion = PromptFusion(width, num_prompts, projection)
         self.base_prompts = base_prompts
         self.lookup = InstructionTaskLookup(instructions_of(policy), encoder, out_key=TASK_KEY, margin=lookup_margin)
         self.graph = TaskRelationGraph(relation, temperature)
@@ -396,8 +391,7 @@ class TSP(Strategy):
     def base_signature(self) -> dict | None:
         if not self.base_prompts:
             return None  # stage 1 is the plain base policy every method shares
-        return {"base_prompts": True, "num_prompts": self.num_prompts, "projection": self.projection,
-                "prompt_attention": self.prompt_attention, "prompt_gate": self.prompt_gate}
+        return {"base_prompts": True, "num_prompts": self.num_prompts, "projection": self.projection}
 
     def base_state(self) -> dict:
         if not self.base_prompts:
@@ -457,8 +451,6 @@ class TSP(Strategy):
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
                "stage2_steps": self.stage2_cfg.steps, "task_heads": self.task_heads,
                "weight_scope": self.weight_scope}
-        if self.prompt_attention != "full" or self.prompt_gate:  # absent by default: older runs resume
-            out.update(prompt_attention=self.prompt_attention, prompt_gate=self.prompt_gate)
         if self.base_prompts:
             out["base_prompts"] = True
         if self.lookup.margin:  # absent by default: older runs resume

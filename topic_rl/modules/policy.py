@@ -332,7 +332,7 @@ def instructions_of(policy: TensorDictSequential) -> tuple[str, ...]:
 
 
 def policy_encoder(policy: TensorDictSequential) -> MultiViewTransformer:
-    """The policy's MVTE (e.g. to set its ``prompt_attention``)."""
+    """The policy's MVTE (its token width, or the parameters a LoRA adapter wraps)."""
     for module in policy.module:
         if isinstance(module.module, MultiViewTransformer):
             return module.module

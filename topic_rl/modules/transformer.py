@@ -3,12 +3,8 @@
 Input tokens are typed (a learned embedding per segment: prompt, language, observation) and
 encoded jointly; the output splits back into ``P_hat`` (the prompt positions) and ``X_hat``
 (language + observation positions). With no prompts (``n = 0``) it is the plain
-transformer-based policy's encoder; task-specific prompts fill the prompt slot.
-
-``prompt_attention`` says what the other tokens see of the prompts: ``"full"`` (default, one
-joint encoding) or ``"read_only"`` (the prompts attend to the language and observation
-tokens, which do not attend to them: ``X_hat`` is then exactly the encoding without prompts,
-so prompts added to a trained encoder change its output only through ``P_hat``).
+transformer-based policy's encoder; task-specific prompts fill the prompt slot, and every
+token attends to every other one (one joint encoding).
 
 Example:
     >>> import torch
@@ -26,16 +22,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-PROMPT_ATTENTION = ("full", "read_only")
-
 
 class MultiViewTransformer(nn.Module):
     """Pre-norm transformer encoder with segment embeddings and key-padding masks."""
 
     def __init__(self, width: int, depth: int = 3, heads: int = 4, mlp_ratio: float = 2.0,
-                 dropout: float = 0.0, prompt_attention: str = "full"):
+                 dropout: float = 0.0):
         super().__init__()
-        self.prompt_attention = prompt_attention
         layer = nn.TransformerEncoderLayer(
             width, heads, int(width * mlp_ratio), dropout, batch_first=True, norm_first=True,
             activation="gelu",
@@ -45,16 +38,6 @@ class MultiViewTransformer(nn.Module):
         self.segment = nn.Parameter(torch.zeros(3, width))  # prompt, language, observation
         nn.init.normal_(self.segment, std=0.02)
         self.norm = nn.LayerNorm(width)
-
-    @property
-    def prompt_attention(self) -> str:
-        return self._prompt_attention
-
-    @prompt_attention.setter
-    def prompt_attention(self, value: str) -> None:
-        if value not in PROMPT_ATTENTION:
-            raise ValueError(f"prompt_attention must be one of {PROMPT_ATTENTION}, got {value!r}")
-        self._prompt_attention = value
 
     def forward(self, lang: torch.Tensor, lang_mask: torch.Tensor, obs: torch.Tensor,
                 obs_mask: torch.Tensor, prompts: torch.Tensor | None = None
@@ -67,12 +50,7 @@ class MultiViewTransformer(nn.Module):
         x = torch.cat([prompts + self.segment[0], lang + self.segment[1], obs + self.segment[2]], -2)
         valid = torch.cat([torch.ones(*batch, n, dtype=torch.bool, device=x.device),
                            lang_mask, obs_mask], -1)
-        attn_mask = None
-        if n and self.prompt_attention == "read_only":
-            attn_mask = torch.zeros(x.shape[-2], x.shape[-2], dtype=torch.bool, device=x.device)
-            attn_mask[n:, :n] = True  # language and observation queries do not see the prompts
         flat = x.reshape(-1, *x.shape[-2:])
-        out = self.norm(self.encoder(flat, mask=attn_mask,
-                                     src_key_padding_mask=~valid.reshape(-1, valid.shape[-1])))
+        out = self.norm(self.encoder(flat, src_key_padding_mask=~valid.reshape(-1, valid.shape[-1])))
         out = out.reshape(x.shape)
         return out[..., n:, :], valid[..., n:], out[..., :n, :]

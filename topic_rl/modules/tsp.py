@@ -5,10 +5,7 @@
   and observation tokens).
 - :class:`PromptFusion` (a ``TensorDictModule``): ``X_out = X_hat + h(P_hat)``, the
   projection ``h`` of the MVTE's prompt outputs (average pooling, linear or MLP over the
-  ``n`` prompts) broadcast-added to every output token; with a gate (``gated=True`` on both
-  modules, ours), ``X_out = X_hat + g ⊙ h(P_hat)`` with a per-task, per-channel ``g``
-  starting at zero, so that a new task's prompts start from the policy without them (with
-  the MVTE's ``prompt_attention="read_only"``, exactly).
+  ``n`` prompts) broadcast-added to every output token.
 - :class:`InstructionTaskLookup` (a ``TensorDictModule``): the task index from the
   instruction and the observation's layout (which state entries it has), as the nearest
   registered instruction embedding (cosine) among the tasks with that layout, so a
@@ -72,68 +69,37 @@ class _Fuse(nn.Module):
         super().__init__()
         self.projection = projection
 
-    def forward(self, x_hat: torch.Tensor, p_hat: torch.Tensor,
-                gate: torch.Tensor | None = None) -> torch.Tensor:
-        added = self.projection(p_hat).unsqueeze(-2)  # [*B, 1, C]
-        return x_hat + (added if gate is None else gate * added)  # gate [*B, 1, C]
-
-
-class _PromptsAndGate(nn.Module):
-    """Two tables read by the same task index: the prompts and their gate."""
-
-    def __init__(self, prompts: PromptTable, gate: PromptTable):
-        super().__init__()
-        self.prompts, self.gate = prompts, gate
-
-    def forward(self, slot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.prompts(slot), self.gate(slot)
+    def forward(self, x_hat: torch.Tensor, p_hat: torch.Tensor) -> torch.Tensor:
+        return x_hat + self.projection(p_hat).unsqueeze(-2)  # [*B, 1, C] onto every token
 
 
 class TaskSpecificPrompts(TensorDictModule):
-    """``n`` learnable prompts per task, read by task index (see module docstring).
-
-    With ``gated=True`` each task also has a gate ``[1, C]`` (written to ``gate_key``,
-    initialised to zero) for :class:`PromptFusion` with ``gated=True``.
-    """
+    """``n`` learnable prompts per task, read by task index (see module docstring)."""
 
     def __init__(self, num_prompts: int = 5, width: int = 128, *, task_key="task_index",
-                 out_key="prompts", gated: bool = False, gate_key="prompt_gate"):
-        table = PromptTable(num_prompts, width)
-        if gated:
-            module, out_keys = _PromptsAndGate(table, PromptTable(1, width)), [out_key, gate_key]
-        else:  # the table itself: checkpoints of ungated prompts keep their parameter names
-            module, out_keys = table, [out_key]
-        super().__init__(module, in_keys=[task_key], out_keys=out_keys)
-        self.gated = gated
+                 out_key="prompts"):
+        super().__init__(PromptTable(num_prompts, width), in_keys=[task_key], out_keys=[out_key])
 
     @property
     def table(self) -> PromptTable:
-        return self.module.prompts if self.gated else self.module
+        return self.module
 
     def add_task(self, init: torch.Tensor | None = None) -> int:
-        """Prompts for a new task (and a zero gate); returns its index."""
-        if self.gated:
-            self.module.gate.add_slot(torch.zeros(1, self.table.width))
+        """Prompts for a new task; returns its index."""
         return self.table.add_slot(init)
 
     def task_parameters(self, index: int) -> list[nn.Parameter]:
-        """What training task ``index`` trains: its prompts (and gate)."""
-        out = [self.table.slots[index]]
-        if self.gated:
-            out.append(self.module.gate.slots[index])
-        return out
+        """What training task ``index`` trains: its prompts."""
+        return [self.table.slots[index]]
 
 
 class PromptFusion(TensorDictModule):
-    """``X_out = X_hat + h(P_hat)`` on the MVTE's outputs, or ``X_hat + g ⊙ h(P_hat)`` with
-    ``gated=True`` (``g`` read from ``gate_key``; see module docstring)."""
+    """``X_out = X_hat + h(P_hat)`` on the MVTE's outputs (see module docstring)."""
 
     def __init__(self, width: int, num_prompts: int = 5, projection: str = "avg", *,
-                 features_key=("features", "x"), prompts_key=("features", "prompts"),
-                 gated: bool = False, gate_key="prompt_gate"):
-        in_keys = [features_key, prompts_key] + ([gate_key] if gated else [])
+                 features_key=("features", "x"), prompts_key=("features", "prompts")):
         super().__init__(_Fuse(PromptProjection(projection, num_prompts, width)),
-                         in_keys=in_keys, out_keys=[features_key])
+                         in_keys=[features_key, prompts_key], out_keys=[features_key])
 
 
 def observation_signature(observation: TensorDictBase) -> tuple[str, ...]:

@@ -12,8 +12,6 @@ options:
   ces_normalize: false   # true: divide the merge by its coefficient sum (ours; the paper's is unnormalised)
   task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
   weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)
-  prompt_attention: full # full | read_only: whether language/observation tokens attend to the prompts (ours)
-  prompt_gate: false     # true: per-task gate g on X_hat + g * h(P_hat), starting at zero (ours)
   base_prompts: false    # true: the base tasks' prompts are trained in stage 1 too, with R and W_base (ours)
   lookup_margin: 0.0     # > 0: a task pick whose score beats the runner-up by less is counted ambiguous (results.json)
   own_templates: true    # key-pose templates seeded in an incremental session are its task's own: kept out of the merge, refit to it, hidden from earlier tasks (ours)

@@ -201,7 +201,11 @@ def test_topic_weight_scope_head_and_last_block_trains_and_merges_the_block(tiny
 @pytest.mark.parametrize("option", ["prompt_attention", "prompt_gate"])
 def test_tsp_refuses_the_removed_gated_read_only_prompts_by_name(tiny_suite, encoder, option):
     with pytest.raises(ValueError, match=f"{option} was removed.*refit-steps.md"):
-        _strategy("tsp", tiny_suite, encoder, **{option: "read_only"})
+        _strategy("tsp", tiny_suite, encoder, **{option: {"prompt_attention": "read_only", "prompt_gate": True}[option]})
+    # an older run folder's config names the old default, which is today's behaviour: it still loads
+    old_default = {"prompt_attention": "full", "prompt_gate": False}[option]
+    assert _strategy("tsp", tiny_suite, encoder, **{option: old_default}).describe() == \
+        _strategy("tsp", tiny_suite, encoder).describe()
 
 
 def test_tsp_base_prompts_are_trained_in_stage_one_and_seed_new_tasks(tiny_suite, demo_cache, encoder):

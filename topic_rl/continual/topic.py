@@ -86,13 +86,11 @@ from topic_rl.modules.tsp import (
 
 TASK_KEY = "task_index"
 TASK_HEADS = (False, True)
-# options measured no gain and removed; a command that still names one is told where the result is
-REMOVED_OPTIONS = {
-    "prompt_attention": "gated read-only prompts measured below full attention with key poses "
-                        "(mini 90.3 / 79.7 against 92.7 / 83.7 at 5 / 1 shots: "
-                        "docs/experiments/2026-12-24-refit-steps.md); leave it out",
-}
-REMOVED_OPTIONS["prompt_gate"] = REMOVED_OPTIONS["prompt_attention"]
+# options measured no gain and removed: option -> (the value that meant today's behaviour, why).
+# A run folder's config from before names the old value and still loads; any other is refused.
+_GATED = ("gated read-only prompts measured below full attention with key poses (mini 90.3 / 79.7 "
+          "against 92.7 / 83.7 at 5 / 1 shots: docs/experiments/2026-12-24-refit-steps.md); leave it out")
+REMOVED_OPTIONS = {"prompt_attention": ("full", _GATED), "prompt_gate": (False, _GATED)}
 
 
 class TSP(Strategy):
@@ -128,9 +126,10 @@ class TSP(Strategy):
                  weight_scope: str = "head", base_prompts: bool = False,
                  lookup_margin: float = 0.0, own_templates: bool = True, refit_steps: int | None = None,
                  refit_lr: float = 1e-3, **kwargs):
-        removed = sorted(REMOVED_OPTIONS.keys() & kwargs.keys())
-        if removed:
-            raise ValueError(f"method.options.{removed[0]} was removed: {REMOVED_OPTIONS[removed[0]]}")
+        for option in sorted(REMOVED_OPTIONS.keys() & kwargs.keys()):
+            same, why = REMOVED_OPTIONS[option]
+            if kwargs.pop(option) != same:
+                raise ValueError(f"method.options.{option} was removed: {why}")
         super().__init__(policy, encoder, **kwargs)
         require_positive(num_prompts=num_prompts, stage2_steps=stage2_steps, descriptor_samples=descriptor_samples)
         width = policy_width(policy)

@@ -1,5 +1,5 @@
 # `make demo`: the grid (every method, 5 shots, seed 0) on mini, sized to finish, set-up
-# included, in about 22 minutes on 2 CPU cores (BENCHMARKS.md, "make demo"): a small base
+# included, in 16-22 minutes on 2 CPU cores, by the host (BENCHMARKS.md, "make demo"): a small base
 # session (as good as 4x the samples on mini's 10 evaluation episodes), short sessions, 5
 # evaluation episodes per task (+-20 points per task), two jobs at a time. Both shot counts:
 #   make demo ARGS="shots=1,5"          (about twice the grid's time)

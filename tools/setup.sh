@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Make the project-local environment from nothing: .venv with a CPU torch where no GPU
 # exists, the pinned stack, and a Vulkan device for SAPIEN (tools/setup_vulkan.sh).
-# Idempotent: a second run with unchanged inputs returns in about a second. pip's and apt's
-# own output goes to $VENV/setup.log (printed in part when a step fails), one line per step
-# to the terminal.
+# Idempotent: a second run with unchanged inputs returns in about a second. pip's own
+# output goes to $VENV/setup.log (its end printed when a step fails), one line per step to
+# the terminal.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -65,13 +65,15 @@ if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
   logged pip install "torch==$TORCH_VERSION" "${extra[@]}"
 fi
 # 2. Hold the installed torch (with its local label, e.g. +cpu) so nothing replaces it.
-installed_torch=$("$VENV/bin/python" -c "import torch; print(torch.__version__)" 2>/dev/null)
+installed_torch=$("$VENV/bin/python" -c "import torch; print(torch.__version__)" 2>/dev/null) || {
+  "$VENV/bin/python" -c "import torch" >&2 || true
+  echo "setup: torch does not import in $VENV; remove $VENV and run make setup again" >&2; exit 1; }
 echo "torch==$installed_torch" > "$VENV/etc/topic_rl_constraints.txt"
 # 3. The package and its pinned stack (pyproject.toml), with the dev tools and the grid's
 #    launchers (pure Python, small).
 echo "setup: pip install -e .[dev,cluster] with torch==$installed_torch held (output in $log)"
 logged pip install -c "$VENV/etc/topic_rl_constraints.txt" -e ".[dev,cluster]"
-pip check >>"$log" 2>&1 || { pip check >&2; echo "setup: pip check failed" >&2; exit 1; }
+logged pip check
 
 # 4. Vulkan for SAPIEN (no-op where a working device exists).
 bash tools/setup_vulkan.sh "$VENV/bin/python"

@@ -103,7 +103,7 @@ tasks:
       - place the sphere inside the box
       - move the round ball into the little bin
   - name: PegInsertionSide
-    env_id: PegInsertionSide-v1
+    env_id: PegInsertionSideGoal-v1
     split: base
     max_episode_steps: 300
     instruction: insert the peg into the hole from the side

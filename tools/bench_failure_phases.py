@@ -115,6 +115,7 @@ def plug_summary(trace: list[dict]) -> dict:
 PHASES = {
     "PickCube-v1": (pick_step, pick_summary),
     "PegInsertionSide-v1": (peg_step, peg_summary),
+    "PegInsertionSideGoal-v1": (peg_step, peg_summary),  # fsail15's: the same task, its goal observed
     "PlugCharger-v1": (plug_step, plug_summary),
 }
 

@@ -96,8 +96,9 @@ def main(argv=None) -> int:
     parser.add_argument("--load-policy", default=None,
                         help="a state dict written by --save-policy: evaluate it instead of training "
                              "(inference settings such as --min-move may differ from its run's)")
-    parser.add_argument("--refine-held", type=int, default=0,
-                        help="the executor's refine_held: corrections of a held object's pose per key pose")
+    parser.add_argument("--refine-held", type=int, default=None,
+                        help="the executor's refine_held: corrections of a held object's pose per key pose "
+                             "(default: the executor's, 3)")
     args = parser.parse_args(argv)
 
     from utils import make_cfg_policy, make_targets, read_policy_file, saved_policy_config
@@ -158,7 +159,8 @@ def main(argv=None) -> int:
                    args.save_policy)
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=2, backend="serial",
                                             steps_per_chunk=1, temporal_ensemble=False, action="keypose",
-                                            executor={"refine_held": args.refine_held}, progress=False))
+                                            executor=None if args.refine_held is None else {"refine_held": args.refine_held},
+                                            progress=False))
     t0 = time.time()
     success = evaluator.run_episodes(policy, task, evaluator.seeds(task, 0)).float().mean().item()
     out = {"task": task.name, "shots": args.shots, "steps": args.steps,

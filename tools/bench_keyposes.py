@@ -135,7 +135,7 @@ def main(argv=None) -> int:
             continue  # not generated: skipped unless asked for by name
         cfg = ActionTargets("keypose").keyframes
         cfg = KeyframeConfig(**{**cfg.__dict__, "rule": task.keyframes})
-        env = make_env(task, suite, executor=ExecutorConfig())
+        env = make_env(task, suite, executor=ExecutorConfig(refine_held=0))  # open loop
         closed_env = make_env(task, suite, executor=ExecutorConfig(refine_held=args.refine)) if args.refine else None
         starts, lengths = episode_bounds(demos)
         n = min(args.demos, len(starts))

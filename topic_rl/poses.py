@@ -110,6 +110,19 @@ HOLD_RADIUS = 0.15  # m: a held object's frame lies this close to the tcp (a peg
 PANDA_QPOS = 9  # 7 arm joints and the 2 fingers; a shorter qpos is a robot without fingers (panda_stick: 7)
 
 
+def holdable(name: str) -> bool:
+    """Whether a pose entry named ``name`` (``extra/<name>``) can be an object in the hand: a
+    goal (``goal_pose``, ``goal_pos``: where an object should go) cannot, however near the
+    tcp it lies; the object brought there would otherwise be confused with it (at
+    PlugCharger's and PegInsertionSideGoal's insertion, charger and peg lie at their goal).
+
+    Example:
+        >>> holdable("peg_pose"), holdable("goal_pose")
+        (True, False)
+    """
+    return not name.startswith("goal")
+
+
 def held_objects(positions: torch.Tensor, tcp: torch.Tensor, qpos: torch.Tensor | None) -> torch.Tensor:
     """``[*B, N]``: which of the objects at ``positions [*B, N, 3]`` the Panda's fingers may
     hold: closed on something (the finger joints ``qpos[..., -2:]`` sum between

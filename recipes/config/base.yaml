@@ -38,7 +38,7 @@ train:
   action_norm: true      # fit per-dimension action mean/std on the base data; the loss counts in those units
   checkpoint_every: 500
 eval:                    # with policy.action=keypose, steps_per_chunk and temporal_ensemble do not apply
-  executor: null         # key poses: KeyPoseEnv's ExecutorConfig fields (null: its defaults)
+  executor: null         # key poses: KeyPoseEnv's ExecutorConfig fields (null: its defaults, the closed loop on a held object with refine_held=3; {refine_held:0}: open loop)
   episodes: null         # null: the suite's eval_episodes
   repeats: null          # null: the suite's eval_repeats
   num_workers: 2

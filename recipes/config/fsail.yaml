@@ -57,7 +57,7 @@ session:                 # every incremental session
   gripper_weight: 4.0    # key poses: a wrong gripper's cost in pose-error units (cm); 1 let TOPIC's refit grasp UnstackCube with an open-gripper template, 0/5 against 5/5 (BENCHMARKS.md)
   checkpoint_every: 100000
 eval:                    # with policy.action=keypose, steps_per_chunk and temporal_ensemble do not apply
-  executor: null         # key poses: KeyPoseEnv's ExecutorConfig fields (null: its defaults)
+  executor: null         # key poses: KeyPoseEnv's ExecutorConfig fields (null: its defaults, the closed loop on a held object with refine_held=3; {refine_held:0}: open loop)
   episodes: null         # null: the suite's eval_episodes
   repeats: null          # null: the suite's eval_repeats
   num_workers: 2

@@ -74,6 +74,21 @@ def test_held_anchors_allow_only_an_object_the_fingers_hold():
         KeyPoseHead(width=32, anchors="any")
 
 
+def test_a_goal_is_no_object_in_the_hand():
+    """A goal pose at the tcp while the fingers hold something (a peg at its goal) is no
+    anchor: only the object is, and with ``holding`` the tcp is then none either."""
+    obs = _obs(batch=1)
+    obs["extra", "goal_pose"] = obs["extra", "tcp_pose"].clone()  # the goal at the tcp
+    obs["extra", "obj_pose"][0, :3] = obs["extra", "tcp_pose"][0, :3] + 0.01
+    obs["agent", "qpos"][0, -2:] = 0.02  # closed on the object
+    layout = frame_layout(obs, 32)
+    feats, mask = torch.randn(1, 3 + layout.num_tokens, 32), torch.ones(1, 3 + layout.num_tokens, dtype=torch.bool)
+    for anchors in ("held", "holding"):
+        dist = KeyPoseHead(width=32, anchors=anchors).distribution(feats, mask, obs)
+        assert dist["anchor_logp"].shape[-1] == 2  # the tcp and obj_pose: goal_pose is no anchor
+    assert dist["anchor_logp"].exp()[0, 0].tolist() == pytest.approx([0.0, 1.0])
+
+
 def test_seeded_templates_only_leave_unseeded_ones_no_probability():
     obs = _obs(batch=2)
     layout = frame_layout(obs, 32)
@@ -623,3 +638,32 @@ def test_a_grasp_at_the_cubes_origin_is_seeded_in_no_toward_frame():
     seeded = matrix_to_quat(rotation_6d_to_matrix(head.proto_rot[0]))
     assert (seeded * rots).sum(-1).abs().max() > 1 - 1e-5  # one demo's own rotation, in the world's axes
     assert (seeded * rots).sum(-1).abs().min() < 0.99  # so not the others'
+
+
+def test_a_grasp_that_turns_with_the_object_is_seeded_in_its_own_axes():
+    """Five demos of a peg lying at yaws far apart, grasped across its axis: in the world's
+    axes each grasp is a template of its own (the task's budget of one per key frame leaves
+    four uncovered); in the peg's own axes one template is every demo's grasp."""
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    yaws = torch.tensor([0.3, 0.9, 1.5, 2.1, 2.7])  # apart by more than the tolerance
+    n = len(yaws)
+    turn = torch.cat([torch.zeros(n, 3), torch.stack([torch.cos(yaws / 2), torch.zeros(n), torch.zeros(n),
+                                                        torch.sin(yaws / 2)], -1)], -1)
+    peg = turn.clone()
+    peg[:, :3] = torch.tensor([0.1, -0.1, 0.02])
+    in_peg = torch.cat([torch.tensor([-0.05, 0.0, 0.0]), down])  # 5 cm behind the centre, fingers down
+    grasp = pose_mul(peg, in_peg.expand(n, 7))
+    obs = TensorDict({"agent": {"qpos": torch.full((n, 9), 0.04)},
+                      "extra": {"tcp_pose": torch.cat([torch.tensor([0.0, 0.0, 0.3]), down]).expand(n, 7).clone(),
+                                "peg_pose": peg}}, [n])
+    part = TensorDict({"observation": obs, "action_chunk": torch.cat([grasp, -torch.ones(n, 1)], -1)[:, None],
+                       "episode": torch.arange(n), "keyframe": torch.ones(n, dtype=torch.long)}, [n])
+    head = KeyPoseHead(width=32, prototypes=8, anchors=False)
+    assert head._seed_templates([part]) == [0]
+    template = torch.cat([head.proto_pos[0], matrix_to_quat(rotation_6d_to_matrix(head.proto_rot[0]))])
+    assert keypose_errors(template, in_peg) < 1e-3  # the grasp in the peg's axes
+    # the head's candidate in the peg's own frame is each demo's grasp
+    dist = head.distribution(torch.zeros(n, 2 + frame_layout(obs, 32).num_tokens, 32),
+                             torch.ones(n, 2 + frame_layout(obs, 32).num_tokens, dtype=torch.bool), obs)
+    peg_frame = 1 + frame_layout(obs, 32).keys.index(("extra", "peg_pose"))
+    assert keypose_errors(dist["candidates"][:, 0, 0, peg_frame, 0], grasp).max() < 1e-3

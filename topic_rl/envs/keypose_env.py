@@ -52,6 +52,7 @@ from torchrl.envs import EnvBase
 
 from topic_rl.envs.maniskill import ManiSkillEnv
 from topic_rl.poses import (
+    holdable,
     interpolate_pose,
     matrix_to_euler_xyz,
     nearest_held,
@@ -77,7 +78,10 @@ class ExecutorConfig:
     settle_steps: int = 8
     gripper_steps: int = 6
     max_inner_steps: int = 100  # per key pose, motion and holds together
-    refine_held: int = 0  # corrections of a held object's pose per key pose (0: the tcp's pose only)
+    # corrections of a held object's pose per key pose (0: the tcp's pose only). 3, as ManiSkill's
+    # insertion planner re-reads the peg 3 times: fsail15's base session 0.08 -> 0.64 on
+    # PegInsertionSide, the other tasks unchanged (docs/experiments/2026-12-24-peg-goal.md)
+    refine_held: int = 3
     refine_pos_tolerance: float = 0.001
     refine_rot_tolerance: float = 0.01
 
@@ -240,7 +244,7 @@ class KeyPoseEnv(EnvBase):
         if obs is None or "extra" not in obs.keys() or "agent" not in obs.keys():
             return None
         extra = obs["extra"]
-        names = [k for k in extra.keys() if k.endswith("_pose") and k != "tcp_pose"
+        names = [k for k in extra.keys() if k.endswith("_pose") and k != "tcp_pose" and holdable(k)
                  and torch.as_tensor(extra[k]).numel() == 7]
         if not names:
             return None

@@ -61,6 +61,7 @@ from topic_rl.modules.tokenizers import IMAGE_GROUPS, token_names
 from topic_rl.poses import (
     OPEN_WIDTH,
     held_objects,
+    holdable,
     matrix_to_quat,
     matrix_to_rotation_6d,
     nearest_held,
@@ -75,6 +76,7 @@ TCP_FRAME = ("extra", "tcp_pose")
 COVER_SAMPLES = 1024  # key poses a template's seeding compares, per task and template
 FRAME_PRIOR_PENALTY = 0.2  # m: the world's and the tcp's extra distance in the nearest-frame prior
 KEYPOSE_DIM = 8
+WORLD_KIND, OWN_KIND, TOWARD_KIND = 0, 1, 2  # a template's seed: in the world's axes, a frame's own, a toward frame's
 TOWARD_MIN_OFFSET = 0.02  # m: a key pose this close to a frame's vertical axis is seeded in no toward frame there
 SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float error) is that object
 LIFT_RADIUS = 0.02  # m: a key pose sent holding something this close to the tcp in the table's plane lifts or lowers it
@@ -403,6 +405,13 @@ class KeyPoseHead(ChunkHead):
             nearest = (rel.norm(dim=-1) + cost).argmin(-1)
             seeds = torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1)[:, None]
             valid = torch.ones(seeds.shape[:2], dtype=torch.bool, device=seeds.device)
+            # column 1: the offset in the nearest frame's own axes, where that is a full pose
+            # (a grasp that turns with the peg's yaw, an insertion that turns with the box's)
+            near_pose = poses.unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(layout.keys), 7)
+            near_pose = near_pose[torch.arange(len(rel)), nearest]
+            own = pose_mul(pose_inv(near_pose), targets[:, :7])
+            full_near = torch.tensor(layout.full_pose, device=seeds.device)[nearest]
+            seeds, valid = torch.cat([seeds, own[:, None]], 1), torch.cat([valid, full_near[:, None]], 1)
             if self.toward_frames:
                 more, ok = self._toward_seeds(poses, layout, nearest, cost, targets[:, :7], k)
                 seeds, valid = torch.cat([seeds, more], 1), torch.cat([valid, ok], 1)
@@ -417,19 +426,21 @@ class KeyPoseHead(ChunkHead):
         if not offsets:
             return []
         # each key pose's seeds: its offset from its nearest frame with the world's axes (column
-        # 0), then (toward_frames) from each toward frame there. A template covers a key pose
-        # through the kind of frame it was seeded in: one seeded in the world's axes (and every
-        # template seeded before, whose frames are not known) through column 0 only, one seeded
-        # in a toward frame through any toward frame. Any frame at all would let a template
-        # cover one demo's key pose by chance (a grasp whose yaw happens to lie within the
-        # tolerance of a base template's in the frame facing the other cube), which the object
-        # shift then breaks in training, and no template is left for that key pose.
+        # 0), in that frame's own axes (column 1, a full pose only), then (toward_frames) from
+        # each toward frame there. A template covers a key pose through the kind of frame it
+        # was seeded in: one seeded in the world's axes (and every template seeded before,
+        # whose frames are not known) through column 0 only, one seeded in a frame's own axes
+        # through column 1, one seeded in a toward frame through any toward frame. Any frame
+        # at all would let a template cover one demo's key pose by chance (a grasp whose yaw
+        # happens to lie within the tolerance of a base template's in the frame facing the
+        # other cube), which the object shift then breaks in training, and no template is left
+        # for that key pose.
         width = max(o.shape[1] for o in offsets)
         masks = torch.cat([torch.cat([m, m.new_zeros(len(m), width - m.shape[1])], 1) for m in masks])  # [M, V]
         offsets = torch.cat([torch.cat([o, o[:, :1].expand(-1, width - o.shape[1], -1)], 1) for o in offsets])
         grips, owner, demo = torch.cat(grips), torch.cat(owner), torch.cat(demo)
-        world_column = torch.zeros(width, dtype=torch.bool, device=masks.device)
-        world_column[0] = True
+        column_kind = torch.full((width,), TOWARD_KIND, dtype=torch.long, device=masks.device)
+        column_kind[0], column_kind[1] = WORLD_KIND, OWN_KIND
         templates = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
         used = self.template_used.nonzero().flatten().tolist()
         free = (~self.template_used).nonzero().flatten().tolist()
@@ -438,17 +449,17 @@ class KeyPoseHead(ChunkHead):
         def errors(poses, opening, to, to_opening):  # a template with the other gripper does not cover
             return keypose_errors(poses, to) + 1e3 * (opening != to_opening)
 
-        def fit(poses, opening, idx, toward):  # [T, len(idx)]: each template's error on key poses
-            # idx through its kind of frame (``toward [T]``), its best seed there
+        def fit(poses, opening, idx, kinds):  # [T, len(idx)]: each template's error on key poses
+            # idx through its kind of frame (``kinds [T]``), its best seed there
             err = errors(poses[:, None, None], opening[:, None, None], offsets[idx][None], opens[idx][None, :, None])
-            kind = torch.where(toward[:, None], ~world_column[None], world_column[None])  # [T, V]
+            kind = column_kind[None] == kinds[:, None]  # [T, V]
             return err.masked_fill(~(masks[idx][None] & kind[:, None]), float("inf")).min(-1).values
 
         everything = torch.arange(len(offsets), device=offsets.device)
         gap = torch.full((len(offsets),), float("inf"))
         if used:  # how far each key pose is from the templates it could use
             gap = fit(templates[used], self.proto_gripper[used] > 0, everything,
-                      torch.zeros(len(used), dtype=torch.bool, device=masks.device)).min(0).values
+                      torch.full((len(used),), WORLD_KIND, device=masks.device)).min(0).values
         seeded, turn, count = [], 0, dict.fromkeys(budget, 0)
         share = free[: max(1, len(free) // 2)]
 
@@ -466,19 +477,18 @@ class KeyPoseHead(ChunkHead):
             turn = part + 1
             # the uncovered key pose that covers the most others of its task (a phase's
             # centre, not its outlier: the budget is one template per phase), on at most
-            # COVER_SAMPLES of them, evenly spaced. A key pose's toward seed is a candidate only
-            # where it covers more demos than its seed in the world's axes: one demo fits both,
-            # and one demo's several samples must not outvote the world's axes
+            # COVER_SAMPLES of them, evenly spaced. A key pose's seed in its frame's own axes
+            # or in a toward frame is a candidate only where it covers more demos than its seed
+            # in the world's axes: one demo fits all, and one demo's several samples must not
+            # outvote the world's axes
             cand = ((owner == part) & (gap > tolerance)).nonzero().flatten()
             cand = cand[:: max(1, math.ceil(len(cand) * width / COVER_SAMPLES))]
             seeds = offsets[cand].reshape(-1, 7)  # [C * V, 7]: every seed of every candidate
-            toward = (~world_column).repeat(len(cand))  # [C * V]: the seed's kind of frame
-            covered = fit(seeds, opens[cand].repeat_interleave(width), cand, toward) <= tolerance  # [C * V, C]
-            eligible = masks[cand].reshape(-1)
-            if width > 1:
-                which = torch.unique(demo[cand], return_inverse=True)[1]  # [C]: each candidate's demo
-                demos = (covered.float() @ torch.nn.functional.one_hot(which).float() > 0).sum(-1).view(-1, width)
-                eligible = eligible & (~toward | (demos > demos[:, :1]).reshape(-1))
+            kinds = column_kind.repeat(len(cand))  # [C * V]: the seed's kind of frame
+            covered = fit(seeds, opens[cand].repeat_interleave(width), cand, kinds) <= tolerance  # [C * V, C]
+            which = torch.unique(demo[cand], return_inverse=True)[1]  # [C]: each candidate's demo
+            demos = (covered.float() @ torch.nn.functional.one_hot(which).float() > 0).sum(-1).view(-1, width)
+            eligible = masks[cand].reshape(-1) & ((kinds == WORLD_KIND) | (demos > demos[:, :1]).reshape(-1))
             best = int(covered.sum(-1).masked_fill(~eligible, -1).argmax())
             i, seed = int(cand[best // width]), offsets[cand[best // width], best % width]
             self.proto_pos[slot] = seed[:3]
@@ -488,7 +498,7 @@ class KeyPoseHead(ChunkHead):
             self.template_used[slot] = True
             seeded.append(slot)
             count[part] += 1
-            gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything, toward[best : best + 1])[0])
+            gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything, kinds[best : best + 1])[0])
         short = open_parts()
         if short:
             label = (lambda p: names[p]) if names is not None else (lambda p: f"part {p}")
@@ -538,7 +548,7 @@ class KeyPoseHead(ChunkHead):
             return targets
         poses = _frame_poses(observation, layout)  # [N, F, 7]
         tcp_i = layout.keys.index(TCP_FRAME)
-        obj = [i for i, full in enumerate(layout.full_pose) if full and i != tcp_i]
+        obj = [i for i, full in enumerate(layout.full_pose) if full and i != tcp_i and holdable(layout.keys[i][-1])]
         qpos = observation.get(QPOS) if QPOS in observation.keys(include_nested=True) else None
         if not obj or qpos is None:
             return targets
@@ -562,7 +572,7 @@ class KeyPoseHead(ChunkHead):
         if self.held_frames or qpos is None or tcp_i is None:
             return None
         full = [i for i, f in enumerate(layout.full_pose) if f]
-        objects = [i for i in full if i != tcp_i]
+        objects = [i for i in full if i != tcp_i and holdable(layout.keys[i][-1])]
         if not objects:
             return None
         held, which = nearest_held(frames[..., objects, :3], frames[..., tcp_i, :3], qpos)  # [*B]
@@ -627,7 +637,7 @@ class KeyPoseHead(ChunkHead):
 
         # anchors: the tcp itself, then (optionally) every full-pose object frame
         obj = [i for i, (key, full) in enumerate(zip(layout.keys, layout.full_pose))
-               if full and i != tcp_i] if self.anchors and tcp_i is not None else []
+               if full and i != tcp_i and holdable(key[-1])] if self.anchors and tcp_i is not None else []
         tcp = frames[..., tcp_i, :] if tcp_i is not None else world[..., 0, :]
         in_hand = [frames.new_tensor([0.0, 0, 0, 1, 0, 0, 0]).expand(*batch, 7)]
         in_hand += [pose_mul(pose_inv(frames[..., i, :]), tcp) for i in obj]

@@ -54,7 +54,7 @@ from topic_rl.modules.keypose_head import (
     tcp_frame_cost,
 )
 from topic_rl.modules.policy import split_at_head
-from topic_rl.poses import nearest_held
+from topic_rl.poses import holdable, nearest_held
 
 ACTION_KEY = "action_chunk"
 PAD_KEY = "action_is_pad"
@@ -253,7 +253,7 @@ def shift_objects(td: TensorDictBase, scale: float, radius: float = 0.05,
     shift = torch.gather(shift, -2, first[..., None].expand(*first.shape, 3))
     # the object in the fingers (a full pose: the head's rule) and every entry of its group
     in_hand, holding = torch.zeros_like(pos[..., 0], dtype=torch.bool), None
-    full = [i for i, (k, j) in enumerate(keys) if j < 0 and obs.get(k).shape[-1] == 7]
+    full = [i for i, (k, j) in enumerate(keys) if j < 0 and obs.get(k).shape[-1] == 7 and holdable(k[-1])]
     if full and QPOS in obs.keys(include_nested=True):
         holding, which = nearest_held(pos[..., full, :], tcp, obs.get(QPOS))  # [*B]
         index = torch.tensor(full, device=pos.device)[which]

@@ -30,12 +30,22 @@ from typing import Any
 
 from topic_rl.envs.solutions import draw_svg, draw_triangle, poke_cube, roll_ball, unstack_cube
 
+
+def peg_insertion_side_goal(env, seed=None, debug=False, vis=False):
+    """PegInsertionSideGoal-v1 (ManiSkill's task with one more observation entry): ManiSkill's
+    own PegInsertionSide planner, imported here so that mplib loads only when it plans."""
+    from mani_skill.examples.motionplanning.panda.solutions.peg_insertion_side import solve
+
+    return solve(env, seed=seed, debug=debug, vis=vis)
+
+
 SOLUTIONS: dict[str, Callable[..., Any]] = {
     "PokeCube-v1": poke_cube.solve,
     "RollBall-v1": roll_ball.solve,
     "DrawTriangle-v1": draw_triangle.solve,
     "DrawSVG-v1": draw_svg.solve,
     "UnstackCube-v1": unstack_cube.solve,  # our own task (topic_rl.envs.tasks)
+    "PegInsertionSideGoal-v1": peg_insertion_side_goal,  # ManiSkill's task, one more observation entry
 }
 """Env id -> ``solve(env, seed=None, debug=False, vis=False)``."""
 

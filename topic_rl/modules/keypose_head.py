@@ -399,7 +399,8 @@ class KeyPoseHead(ChunkHead):
                     cost = cost.masked_fill(held.unsqueeze(1), float("inf"))
                 cost[..., tcp_i] = tcp_frame_cost(targets.view(-1, k, targets.shape[-1])[..., :3],
                                                   poses[:, tcp_i, :3], holding)
-            frames = poses[..., :3].unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(layout.keys), 3)
+            per_key = poses.unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(layout.keys), 7)  # [N*K, F, 7]
+            frames = per_key[..., :3]
             cost = cost.reshape(-1, len(layout.keys))
             rel = targets[:, None, :3] - frames  # [N*K, F, 3]: offsets with the world's axes
             nearest = (rel.norm(dim=-1) + cost).argmin(-1)
@@ -407,9 +408,7 @@ class KeyPoseHead(ChunkHead):
             valid = torch.ones(seeds.shape[:2], dtype=torch.bool, device=seeds.device)
             # column 1: the offset in the nearest frame's own axes, where that is a full pose
             # (a grasp that turns with the peg's yaw, an insertion that turns with the box's)
-            near_pose = poses.unsqueeze(1).expand(-1, k, -1, -1).reshape(-1, len(layout.keys), 7)
-            near_pose = near_pose[torch.arange(len(rel)), nearest]
-            own = pose_mul(pose_inv(near_pose), targets[:, :7])
+            own = pose_mul(pose_inv(per_key[torch.arange(len(rel)), nearest]), targets[:, :7])
             full_near = torch.tensor(layout.full_pose, device=seeds.device)[nearest]
             seeds, valid = torch.cat([seeds, own[:, None]], 1), torch.cat([valid, full_near[:, None]], 1)
             if self.toward_frames:

@@ -5,9 +5,10 @@ reports ``goal_pose``, where the peg's centre lies once its head is in the hole.
 moved back along its axis by the peg's half length, the pose ManiSkill's motion planner aims
 the peg by); its ``PegInsertionSide-v1`` does not put it in the observation. It is a function
 of entries the observation has (``box_hole_pose`` and ``peg_half_size``), so it adds no
-information a policy could not compute; it adds a *frame*. The key-pose head aims a held
-object's pose at an observed frame (:class:`~topic_rl.modules.keypose_head.KeyPoseHead`,
-``anchors="holding"``): in ``box_hole_pose`` the peg's centre at insertion lies at minus its
+information a policy could not compute; it adds a *frame*. The key-pose head sends a key pose
+as an offset in an observed frame, for the tcp or for the object in the hand
+(:class:`~topic_rl.modules.keypose_head.KeyPoseHead`): in ``box_hole_pose`` the peg's centre
+at insertion lies at minus its
 half length, which is drawn per episode (8.5 to 12.5 cm), so one offset cannot fit every
 peg; in ``goal_pose`` it lies at the origin for every peg (measured over the 100 demos:
 std 2 mm across the hole's axis, docs/tasks.md). A point cloud shows a policy the peg's

@@ -9,6 +9,9 @@ from tensordict.nn import TensorDictSequential
 from topic_rl.continual.trainer import BCConfig, BCTrainer, fit_normalization, make_bc_loss
 from topic_rl.data.buffers import ActionTargets, SessionReplayBuffers, session_demos
 from topic_rl.modules.keypose_head import (
+    MASKED_LOGP,
+    OBJECT_AXES,
+    TCP_AXES,
     KeyPoseHead,
     frame_layout,
     frame_marginal,
@@ -667,3 +670,41 @@ def test_a_grasp_that_turns_with_the_object_is_seeded_in_its_own_axes():
                              torch.ones(n, 2 + frame_layout(obs, 32).num_tokens, dtype=torch.bool), obs)
     peg_frame = 1 + frame_layout(obs, 32).keys.index(("extra", "peg_pose"))
     assert keypose_errors(dist["candidates"][:, 0, 0, peg_frame, 0], grasp).max() < 1e-3
+    assert head.template_axes[0] == OBJECT_AXES  # and kept to an object's own axes
+    tcp_frame = 1 + frame_layout(obs, 32).keys.index(("extra", "tcp_pose"))
+    assert (dist["frame_logp"][:, 0, tcp_frame, 0] < MASKED_LOGP).all()
+
+
+def test_a_release_where_the_gripper_is_is_one_template_in_the_tcps_axes():
+    """StackCube's last key pose opens the gripper where it is, whatever its yaw (the cube's,
+    up to its symmetry, from the grasp): in the world's axes each demo's is a template of its
+    own, in the cube's axes two demos share one; in the tcp's own axes one template (the
+    identity) is all of them. Kept to the tcp's frame, it is not
+    applied in the released cube's frame at the same place (whose axes would turn the
+    gripper up: what made StackCube fall from 0.95 to 0.75 at 5 shots)."""
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    yaws = torch.tensor([0.3, 0.9, 1.5, 2.1, 2.7])
+    n = len(yaws)
+    turn = torch.cat([torch.zeros(n, 3), torch.stack([torch.cos(yaws / 2), torch.zeros(n), torch.zeros(n),
+                                                        torch.sin(yaws / 2)], -1)], -1)
+    tcp = pose_mul(turn, torch.cat([torch.zeros(3), down]).expand(n, 7))
+    tcp[:, :3] = torch.tensor([0.1, 0.0, 0.06])
+    # just let go (open fingers); the cube grasped at another of its four symmetric yaws in some
+    quarter = yaws + math.pi / 2 * torch.tensor([0.0, 1, 2, 3, 1])
+    cube = torch.cat([torch.tensor([0.1, 0.0, 0.06]).expand(n, 3), torch.cos(quarter / 2)[:, None],
+                      torch.zeros(n, 2), torch.sin(quarter / 2)[:, None]], -1)
+    obs = TensorDict({"agent": {"qpos": torch.full((n, 9), 0.04)},
+                      "extra": {"tcp_pose": tcp, "cubeA_pose": cube}}, [n])
+    part = TensorDict({"observation": obs, "action_chunk": torch.cat([tcp, torch.ones(n, 1)], -1)[:, None],
+                       "episode": torch.arange(n), "keyframe": torch.ones(n, dtype=torch.long)}, [n])
+    head = KeyPoseHead(width=32, prototypes=8, anchors=False)
+    assert head._seed_templates([part]) == [0]
+    template = torch.cat([head.proto_pos[0], matrix_to_quat(rotation_6d_to_matrix(head.proto_rot[0]))])
+    assert keypose_errors(template, torch.tensor([0.0, 0, 0, 1, 0, 0, 0])) < 1e-3
+    assert head.template_axes[0] == TCP_AXES
+    layout = frame_layout(obs, 32)
+    dist = head.distribution(torch.zeros(n, 2 + layout.num_tokens, 32),
+                             torch.ones(n, 2 + layout.num_tokens, dtype=torch.bool), obs)
+    tcp_frame = 1 + layout.keys.index(("extra", "tcp_pose"))
+    assert torch.allclose(dist["frame_logp"][:, 0, tcp_frame, 0], torch.zeros(n), atol=1e-6)  # the tcp's only
+    assert keypose_errors(head.predict(dist)[:, 0, :7], tcp).max() < 1e-3  # open where it is

@@ -76,7 +76,12 @@ TCP_FRAME = ("extra", "tcp_pose")
 COVER_SAMPLES = 1024  # key poses a template's seeding compares, per task and template
 FRAME_PRIOR_PENALTY = 0.2  # m: the world's and the tcp's extra distance in the nearest-frame prior
 KEYPOSE_DIM = 8
-WORLD_KIND, OWN_KIND, TOWARD_KIND = 0, 1, 2  # a template's seed: in the world's axes, a frame's own, a toward frame's
+# a template's seed: in the world's axes, an object's own, the tcp's own, a toward frame's
+WORLD_KIND, OWN_KIND, TCP_KIND, TOWARD_KIND = 0, 1, 2, 3
+# the reference frames a template may use (``KeyPoseHead.template_axes``): any; only the tcp's
+# own axes; only an object's own axes (a template seeded in a frame's own axes: its rotation
+# is relative to that frame's, and meaningless in another kind of frame)
+ANY_AXES, TCP_AXES, OBJECT_AXES = 0, 1, 2
 TOWARD_MIN_OFFSET = 0.02  # m: a key pose this close to a frame's vertical axis is seeded in no toward frame there
 SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float error) is that object
 LIFT_RADIUS = 0.02  # m: a key pose sent holding something this close to the tcp in the table's plane lifts or lowers it
@@ -330,6 +335,10 @@ class KeyPoseHead(ChunkHead):
         # the command a template sends when it closes the gripper: the demos' own (ManiSkill's
         # LiftPegUpright planner closes at -0.6, a looser grip that lets the peg pivot upright)
         self.register_buffer("proto_closed", torch.full((prototypes,), -1.0))
+        # which reference frames each template may use (ANY_AXES, TCP_AXES, OBJECT_AXES): a
+        # template seeded in the tcp's own axes ("open where you are") applied in the cube's
+        # own axes at the same place would turn the gripper to the cube's orientation
+        self.register_buffer("template_axes", torch.full((prototypes,), ANY_AXES, dtype=torch.long))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # a head saved before 2026-12-21 also holds the mixed offsets' gripper layer, unused
@@ -340,6 +349,8 @@ class KeyPoseHead(ChunkHead):
         state_dict.setdefault(prefix + "proto_closed", torch.full((self.prototypes,), -1.0))
         # ... and one saved before the frame choice was conditioned on the template
         state_dict.setdefault(prefix + "template_frame", torch.zeros_like(self.template_frame.detach()))
+        # ... and one saved before templates seeded in a frame's own axes kept to that kind of frame
+        state_dict.setdefault(prefix + "template_axes", torch.full((self.prototypes,), ANY_AXES, dtype=torch.long))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @torch.no_grad()
@@ -406,11 +417,18 @@ class KeyPoseHead(ChunkHead):
             nearest = (rel.norm(dim=-1) + cost).argmin(-1)
             seeds = torch.cat([rel[torch.arange(len(rel)), nearest], targets[:, 3:7]], -1)[:, None]
             valid = torch.ones(seeds.shape[:2], dtype=torch.bool, device=seeds.device)
-            # column 1: the offset in the nearest frame's own axes, where that is a full pose
-            # (a grasp that turns with the peg's yaw, an insertion that turns with the box's)
+            # column 1: the offset in the nearest object's own axes, where that is a full pose
+            # (a grasp that turns with the peg's yaw, an insertion that turns with the box's);
+            # column 2: in the tcp's own axes (a lift, "open where you are"), whatever is nearest
             own = pose_mul(pose_inv(per_key[torch.arange(len(rel)), nearest]), targets[:, :7])
             full_near = torch.tensor(layout.full_pose, device=seeds.device)[nearest]
-            seeds, valid = torch.cat([seeds, own[:, None]], 1), torch.cat([valid, full_near[:, None]], 1)
+            if TCP_FRAME in layout.keys:
+                full_near = full_near & (nearest != tcp_i)
+                by_tcp, has_tcp = pose_mul(pose_inv(per_key[:, tcp_i]), targets[:, :7]), torch.ones_like(full_near)
+            else:
+                by_tcp, has_tcp = own, torch.zeros_like(full_near)
+            seeds = torch.cat([seeds, own[:, None], by_tcp[:, None]], 1)
+            valid = torch.cat([valid, full_near[:, None], has_tcp[:, None]], 1)
             if self.toward_frames:
                 more, ok = self._toward_seeds(poses, layout, nearest, cost, targets[:, :7], k)
                 seeds, valid = torch.cat([seeds, more], 1), torch.cat([valid, ok], 1)
@@ -425,11 +443,12 @@ class KeyPoseHead(ChunkHead):
         if not offsets:
             return []
         # each key pose's seeds: its offset from its nearest frame with the world's axes (column
-        # 0), in that frame's own axes (column 1, a full pose only), then (toward_frames) from
-        # each toward frame there. A template covers a key pose through the kind of frame it
-        # was seeded in: one seeded in the world's axes (and every template seeded before,
-        # whose frames are not known) through column 0 only, one seeded in a frame's own axes
-        # through column 1, one seeded in a toward frame through any toward frame. Any frame
+        # 0), in that frame's own axes (column 1, an object's full pose only), in the tcp's own
+        # axes (column 2), then (toward_frames) from each toward frame there. A template covers
+        # a key pose through the kind of frame it was seeded in (``template_axes``): one seeded
+        # in the world's axes (or in a toward frame, or seeded before its kind was kept) through
+        # column 0, one seeded in an object's own axes through column 1, in the tcp's through
+        # column 2, one seeded in a toward frame also through any toward frame. Any frame
         # at all would let a template cover one demo's key pose by chance (a grasp whose yaw
         # happens to lie within the tolerance of a base template's in the frame facing the
         # other cube), which the object shift then breaks in training, and no template is left
@@ -439,7 +458,7 @@ class KeyPoseHead(ChunkHead):
         offsets = torch.cat([torch.cat([o, o[:, :1].expand(-1, width - o.shape[1], -1)], 1) for o in offsets])
         grips, owner, demo = torch.cat(grips), torch.cat(owner), torch.cat(demo)
         column_kind = torch.full((width,), TOWARD_KIND, dtype=torch.long, device=masks.device)
-        column_kind[0], column_kind[1] = WORLD_KIND, OWN_KIND
+        column_kind[0], column_kind[1], column_kind[2] = WORLD_KIND, OWN_KIND, TCP_KIND
         templates = torch.cat([self.proto_pos, matrix_to_quat(rotation_6d_to_matrix(self.proto_rot))], -1)
         used = self.template_used.nonzero().flatten().tolist()
         free = (~self.template_used).nonzero().flatten().tolist()
@@ -457,8 +476,9 @@ class KeyPoseHead(ChunkHead):
         everything = torch.arange(len(offsets), device=offsets.device)
         gap = torch.full((len(offsets),), float("inf"))
         if used:  # how far each key pose is from the templates it could use
+            kind_of_axes = torch.tensor([WORLD_KIND, TCP_KIND, OWN_KIND], device=masks.device)  # by ANY/TCP/OBJECT_AXES
             gap = fit(templates[used], self.proto_gripper[used] > 0, everything,
-                      torch.full((len(used),), WORLD_KIND, device=masks.device)).min(0).values
+                      kind_of_axes[self.template_axes[used].to(masks.device)]).min(0).values
         seeded, turn, count = [], 0, dict.fromkeys(budget, 0)
         share = free[: max(1, len(free) // 2)]
 
@@ -495,6 +515,8 @@ class KeyPoseHead(ChunkHead):
             self.proto_gripper[slot] = 2.0 if grips[i] > 0 else -2.0
             self.proto_closed[slot] = grips[i] if grips[i] <= 0 else -1.0
             self.template_used[slot] = True
+            kind = int(kinds[best])
+            self.template_axes[slot] = TCP_AXES if kind == TCP_KIND else OBJECT_AXES if kind == OWN_KIND else ANY_AXES
             seeded.append(slot)
             count[part] += 1
             gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything, kinds[best : best + 1])[0])
@@ -589,6 +611,18 @@ class KeyPoseHead(ChunkHead):
             mask = torch.cat([mask, same[..., [a for a, _ in pairs]] | same[..., [b for _, b in pairs]]], -1)
         return mask & held.unsqueeze(-1)
 
+    def _template_axes_mask(self, layout: FrameLayout, num_ref: int) -> torch.Tensor:
+        """``[P, F1]``: the reference frames (world, frames, aligned, toward) each template
+        may use: every one, the tcp's own pose only, or an object's own pose only
+        (``template_axes``)."""
+        tcp_own = torch.zeros(num_ref, dtype=torch.bool)
+        object_own = torch.zeros(num_ref, dtype=torch.bool)
+        for i, (key, full) in enumerate(zip(layout.keys, layout.full_pose)):
+            if full:
+                (tcp_own if key == TCP_FRAME else object_own)[1 + i] = True
+        choices = torch.stack([torch.ones(num_ref, dtype=torch.bool), tcp_own, object_own])  # by ANY/TCP/OBJECT_AXES
+        return choices[self.template_axes.cpu()]
+
     def distribution(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                      names: torch.Tensor | None = None) -> dict:
         """Everything the loss and the prediction need: per (anchor, frame, offset) candidate
@@ -632,7 +666,11 @@ class KeyPoseHead(ChunkHead):
         held_ref = self._held_reference(frames, layout, tcp_i, qpos, pairs)
         if held_ref is not None:  # the object in the hand moves with the tcp: no frame to aim by
             frame_logits = frame_logits.masked_fill(held_ref[..., None, None, :], -1e9)
-        frame_logp = torch.log_softmax(frame_logits, -1).transpose(-1, -2)  # [*B, K, F1, P]: log p(frame | template)
+        axes = self._template_axes_mask(layout, ref.shape[-2]).to(frame_logits.device)  # [P, F1]
+        frame_logits = frame_logits.masked_fill(~axes, -1e9)
+        # a template none of whose frames is there (or all held) is no candidate at all
+        frame_logp = torch.log_softmax(frame_logits, -1).masked_fill(frame_logits <= -1e9, -1e9)
+        frame_logp = frame_logp.transpose(-1, -2)  # [*B, K, F1, P]: log p(frame | template)
 
         # anchors: the tcp itself, then (optionally) every full-pose object frame
         obj = [i for i, (key, full) in enumerate(zip(layout.keys, layout.full_pose))

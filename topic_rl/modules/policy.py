@@ -240,7 +240,7 @@ def template_state(policy: TensorDictSequential) -> TensorDict:
     besides its weights where later sessions seed more templates (empty for other heads)."""
     prefix = f"module.{len(policy.module) - 1}.module."
     named = {**dict(policy.named_parameters()), **dict(policy.named_buffers())}
-    keep = {prefix + n for n in (*KEYPOSE_TEMPLATE_PARAMS, "template_used", "proto_closed")}
+    keep = {prefix + n for n in (*KEYPOSE_TEMPLATE_PARAMS, "template_used", "proto_closed", "template_axes")}
     return TensorDict({n: v.detach().clone() for n, v in named.items() if n in keep}, []).unflatten_keys(".")
 
 

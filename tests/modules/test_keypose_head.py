@@ -708,3 +708,26 @@ def test_a_release_where_the_gripper_is_is_one_template_in_the_tcps_axes():
     tcp_frame = 1 + layout.keys.index(("extra", "tcp_pose"))
     assert torch.allclose(dist["frame_logp"][:, 0, tcp_frame, 0], torch.zeros(n), atol=1e-6)  # the tcp's only
     assert keypose_errors(head.predict(dist)[:, 0, :7], tcp).max() < 1e-3  # open where it is
+
+
+def test_a_lift_is_not_seeded_in_the_tcps_axes():
+    """Five lifts of 30 cm from tcps at yaws far apart: in the tcp's own axes one template
+    would be all of them, but "30 cm up from where the tcp is" is reached and then chosen
+    again (LiftPegUpright's base session fell from 0.92 to 0.00 so): only a key pose at the
+    tcp is seeded in its axes."""
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    yaws = torch.tensor([0.3, 0.9, 1.5, 2.1, 2.7])
+    n = len(yaws)
+    turn = torch.cat([torch.zeros(n, 3), torch.stack([torch.cos(yaws / 2), torch.zeros(n), torch.zeros(n),
+                                                        torch.sin(yaws / 2)], -1)], -1)
+    tcp = pose_mul(turn, torch.cat([torch.zeros(3), down]).expand(n, 7))
+    tcp[:, :3] = torch.tensor([0.1, 0.0, 0.05])
+    lift = tcp.clone()
+    lift[:, 2] = 0.35
+    obs = TensorDict({"agent": {"qpos": torch.full((n, 9), 0.04)},
+                      "extra": {"tcp_pose": tcp, "obj_pose": torch.tensor([0.3, 0.2, 0.02, 1, 0, 0, 0]).expand(n, 7)}}, [n])
+    part = TensorDict({"observation": obs, "action_chunk": torch.cat([lift, torch.ones(n, 1)], -1)[:, None],
+                       "episode": torch.arange(n), "keyframe": torch.ones(n, dtype=torch.long)}, [n])
+    head = KeyPoseHead(width=32, prototypes=8, anchors=False)
+    assert head._seed_templates([part]) == [0]
+    assert head.template_axes[0] != TCP_AXES

@@ -710,11 +710,12 @@ def test_a_release_where_the_gripper_is_is_one_template_in_the_tcps_axes():
     assert keypose_errors(head.predict(dist)[:, 0, :7], tcp).max() < 1e-3  # open where it is
 
 
-def test_a_lift_is_not_seeded_in_the_tcps_axes():
-    """Five lifts of 30 cm from tcps at yaws far apart: in the tcp's own axes one template
-    would be all of them, but "30 cm up from where the tcp is" is reached and then chosen
-    again (LiftPegUpright's base session fell from 0.92 to 0.00 so): only a key pose at the
-    tcp is seeded in its axes."""
+def test_a_lift_nearest_an_object_is_not_seeded_in_the_tcps_axes():
+    """Five lifts of 30 cm from tcps at yaws far apart, with open fingers (the object, not
+    the tcp, is the nearest frame): in the tcp's own axes one template would be all of them,
+    but "30 cm up from where the tcp is" is reached and then chosen again (LiftPegUpright's
+    base session fell from 0.92 to 0.00 so): only a key pose at the tcp or nearest it is
+    seeded in its axes."""
     down = torch.tensor([0.0, 1.0, 0.0, 0.0])
     yaws = torch.tensor([0.3, 0.9, 1.5, 2.1, 2.7])
     n = len(yaws)

@@ -82,7 +82,7 @@ WORLD_KIND, OWN_KIND, TCP_KIND, TOWARD_KIND = 0, 1, 2, 3
 # own axes; only an object's own axes (a template seeded in a frame's own axes: its rotation
 # is relative to that frame's, and meaningless in another kind of frame)
 ANY_AXES, TCP_AXES, OBJECT_AXES = 0, 1, 2
-TCP_AXES_RADIUS = 0.01  # m: only a key pose this close to the tcp is seeded in the tcp's own axes
+TCP_AXES_RADIUS = 0.01  # m: a key pose this close to the tcp is seeded in the tcp's own axes too
 TOWARD_MIN_OFFSET = 0.02  # m: a key pose this close to a frame's vertical axis is seeded in no toward frame there
 SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float error) is that object
 LIFT_RADIUS = 0.02  # m: a key pose sent holding something this close to the tcp in the table's plane lifts or lowers it
@@ -420,15 +420,16 @@ class KeyPoseHead(ChunkHead):
             valid = torch.ones(seeds.shape[:2], dtype=torch.bool, device=seeds.device)
             # column 1: the offset in the nearest object's own axes, where that is a full pose
             # (a grasp that turns with the peg's yaw, an insertion that turns with the box's);
-            # column 2: in the tcp's own axes, for a key pose at the tcp ("open where you are"),
-            # whatever is nearest; not one that moves it: "29 cm up from the tcp" is reached
-            # and then chosen again, and again (LiftPegUpright's lift, 0.92 -> 0.00)
+            # column 2: in the tcp's own axes, for a key pose whose nearest frame is the tcp (a
+            # lift of what it holds) or one at the tcp ("open where you are"), whatever is
+            # nearest; not for every key pose: "29 cm up from the tcp" then also covers a lift
+            # nearest the peg, is reached and chosen again (LiftPegUpright 0.92 -> 0.00)
             own = pose_mul(pose_inv(per_key[torch.arange(len(rel)), nearest]), targets[:, :7])
             full_near = torch.tensor(layout.full_pose, device=seeds.device)[nearest]
             if TCP_FRAME in layout.keys:
                 full_near = full_near & (nearest != tcp_i)
                 by_tcp = pose_mul(pose_inv(per_key[:, tcp_i]), targets[:, :7])
-                has_tcp = by_tcp[:, :3].norm(dim=-1) <= TCP_AXES_RADIUS
+                has_tcp = (by_tcp[:, :3].norm(dim=-1) <= TCP_AXES_RADIUS) | (nearest == tcp_i)
             else:
                 by_tcp, has_tcp = own, torch.zeros_like(full_near)
             seeds = torch.cat([seeds, own[:, None], by_tcp[:, None]], 1)

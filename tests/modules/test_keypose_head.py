@@ -675,6 +675,16 @@ def test_a_grasp_that_turns_with_the_object_is_seeded_in_its_own_axes():
     assert (dist["frame_logp"][:, 0, tcp_frame, 0] < MASKED_LOGP).all()
 
 
+def _turned_tcps(yaws, height):
+    """``[n, 7]``: tcps at (0.1, 0, ``height``), fingers down, turned about the vertical by ``yaws``."""
+    n = len(yaws)
+    turn = torch.cat([torch.zeros(n, 3), torch.stack([torch.cos(yaws / 2), torch.zeros(n), torch.zeros(n),
+                                                        torch.sin(yaws / 2)], -1)], -1)
+    tcp = pose_mul(turn, torch.cat([torch.zeros(3), torch.tensor([0.0, 1.0, 0.0, 0.0])]).expand(n, 7))
+    tcp[:, :3] = torch.tensor([0.1, 0.0, height])
+    return tcp
+
+
 def test_a_release_where_the_gripper_is_is_one_template_in_the_tcps_axes():
     """StackCube's last key pose opens the gripper where it is, whatever its yaw (the cube's,
     up to its symmetry, from the grasp): in the world's axes each demo's is a template of its
@@ -682,13 +692,8 @@ def test_a_release_where_the_gripper_is_is_one_template_in_the_tcps_axes():
     identity) is all of them. Kept to the tcp's frame, it is not
     applied in the released cube's frame at the same place (whose axes would turn the
     gripper up: what made StackCube fall from 0.95 to 0.75 at 5 shots)."""
-    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
     yaws = torch.tensor([0.3, 0.9, 1.5, 2.1, 2.7])
-    n = len(yaws)
-    turn = torch.cat([torch.zeros(n, 3), torch.stack([torch.cos(yaws / 2), torch.zeros(n), torch.zeros(n),
-                                                        torch.sin(yaws / 2)], -1)], -1)
-    tcp = pose_mul(turn, torch.cat([torch.zeros(3), down]).expand(n, 7))
-    tcp[:, :3] = torch.tensor([0.1, 0.0, 0.06])
+    n, tcp = len(yaws), _turned_tcps(yaws, 0.06)
     # just let go (open fingers); the cube grasped at another of its four symmetric yaws in some
     quarter = yaws + math.pi / 2 * torch.tensor([0.0, 1, 2, 3, 1])
     cube = torch.cat([torch.tensor([0.1, 0.0, 0.06]).expand(n, 3), torch.cos(quarter / 2)[:, None],
@@ -716,13 +721,7 @@ def test_a_lift_nearest_an_object_is_not_seeded_in_the_tcps_axes():
     but "30 cm up from where the tcp is" is reached and then chosen again (LiftPegUpright's
     base session fell from 0.92 to 0.00 so): only a key pose at the tcp or nearest it is
     seeded in its axes."""
-    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
-    yaws = torch.tensor([0.3, 0.9, 1.5, 2.1, 2.7])
-    n = len(yaws)
-    turn = torch.cat([torch.zeros(n, 3), torch.stack([torch.cos(yaws / 2), torch.zeros(n), torch.zeros(n),
-                                                        torch.sin(yaws / 2)], -1)], -1)
-    tcp = pose_mul(turn, torch.cat([torch.zeros(3), down]).expand(n, 7))
-    tcp[:, :3] = torch.tensor([0.1, 0.0, 0.05])
+    n, tcp = 5, _turned_tcps(torch.tensor([0.3, 0.9, 1.5, 2.1, 2.7]), 0.05)
     lift = tcp.clone()
     lift[:, 2] = 0.35
     obs = TensorDict({"agent": {"qpos": torch.full((n, 9), 0.04)},

@@ -82,6 +82,8 @@ WORLD_KIND, OWN_KIND, TCP_KIND, TOWARD_KIND = 0, 1, 2, 3
 # own axes; only an object's own axes (a template seeded in a frame's own axes: its rotation
 # is relative to that frame's, and meaningless in another kind of frame)
 ANY_AXES, TCP_AXES, OBJECT_AXES = 0, 1, 2
+AXES_OF_KIND = (ANY_AXES, OBJECT_AXES, TCP_AXES, ANY_AXES)  # by WORLD/OWN/TCP/TOWARD_KIND
+KIND_OF_AXES = (WORLD_KIND, TCP_KIND, OWN_KIND)  # the seed column a template covers through, by its axes
 TCP_AXES_RADIUS = 0.01  # m: a key pose this close to the tcp is seeded in the tcp's own axes too
 TOWARD_MIN_OFFSET = 0.02  # m: a key pose this close to a frame's vertical axis is seeded in no toward frame there
 SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float error) is that object
@@ -481,9 +483,8 @@ class KeyPoseHead(ChunkHead):
         everything = torch.arange(len(offsets), device=offsets.device)
         gap = torch.full((len(offsets),), float("inf"))
         if used:  # how far each key pose is from the templates it could use
-            kind_of_axes = torch.tensor([WORLD_KIND, TCP_KIND, OWN_KIND], device=masks.device)  # by ANY/TCP/OBJECT_AXES
-            gap = fit(templates[used], self.proto_gripper[used] > 0, everything,
-                      kind_of_axes[self.template_axes[used].to(masks.device)]).min(0).values
+            used_kinds = torch.tensor(KIND_OF_AXES, device=masks.device)[self.template_axes[used].to(masks.device)]
+            gap = fit(templates[used], self.proto_gripper[used] > 0, everything, used_kinds).min(0).values
         seeded, turn, count = [], 0, dict.fromkeys(budget, 0)
         share = free[: max(1, len(free) // 2)]
 
@@ -520,8 +521,7 @@ class KeyPoseHead(ChunkHead):
             self.proto_gripper[slot] = 2.0 if grips[i] > 0 else -2.0
             self.proto_closed[slot] = grips[i] if grips[i] <= 0 else -1.0
             self.template_used[slot] = True
-            kind = int(kinds[best])
-            self.template_axes[slot] = TCP_AXES if kind == TCP_KIND else OBJECT_AXES if kind == OWN_KIND else ANY_AXES
+            self.template_axes[slot] = AXES_OF_KIND[int(kinds[best])]
             seeded.append(slot)
             count[part] += 1
             gap = torch.minimum(gap, fit(seed[None], opens[i][None], everything, kinds[best : best + 1])[0])
@@ -620,13 +620,11 @@ class KeyPoseHead(ChunkHead):
         """``[P, F1]``: the reference frames (world, frames, aligned, toward) each template
         may use: every one, the tcp's own pose only, or an object's own pose only
         (``template_axes``)."""
-        tcp_own = torch.zeros(num_ref, dtype=torch.bool)
-        object_own = torch.zeros(num_ref, dtype=torch.bool)
+        choices = [[True] * num_ref, [False] * num_ref, [False] * num_ref]  # by ANY/TCP/OBJECT_AXES
         for i, (key, full) in enumerate(zip(layout.keys, layout.full_pose)):
             if full:
-                (tcp_own if key == TCP_FRAME else object_own)[1 + i] = True
-        choices = torch.stack([torch.ones(num_ref, dtype=torch.bool), tcp_own, object_own])  # by ANY/TCP/OBJECT_AXES
-        return choices[self.template_axes.cpu()]
+                choices[TCP_AXES if key == TCP_FRAME else OBJECT_AXES][1 + i] = True
+        return torch.tensor(choices, device=self.template_axes.device)[self.template_axes]
 
     def distribution(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                      names: torch.Tensor | None = None) -> dict:
@@ -671,7 +669,7 @@ class KeyPoseHead(ChunkHead):
         held_ref = self._held_reference(frames, layout, tcp_i, qpos, pairs)
         if held_ref is not None:  # the object in the hand moves with the tcp: no frame to aim by
             frame_logits = frame_logits.masked_fill(held_ref[..., None, None, :], -1e9)
-        axes = self._template_axes_mask(layout, ref.shape[-2]).to(frame_logits.device)  # [P, F1]
+        axes = self._template_axes_mask(layout, ref.shape[-2])  # [P, F1]
         frame_logits = frame_logits.masked_fill(~axes, -1e9)
         # a template none of whose frames is there (or all held) is no candidate at all
         frame_logp = torch.log_softmax(frame_logits, -1).masked_fill(frame_logits <= -1e9, -1e9)

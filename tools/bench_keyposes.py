@@ -83,19 +83,19 @@ def held_objects(ep, frames: list[int]) -> list:
     objects = [k for k, full in zip(layout.keys, layout.full_pose) if full and k != TCP_FRAME]
     obs = lambda i: ep["observation"][i] if i < len(ep) else ep["next", "observation"][len(ep) - 1]  # noqa: E731
     out = []
-    for i in frames:
-        sent = obs(i)
+    for frame in frames:
+        sent = obs(frame)
         if not objects:
             out.append(None)
             continue
         positions = torch.stack([sent.get(k)[:3] for k in objects]).float()
         tcp = sent.get(TCP_FRAME)[:3].float()
-        held, i = nearest_held(positions, tcp, sent.get(QPOS).float())
+        held, which = nearest_held(positions, tcp, sent.get(QPOS).float())
         if not bool(held):
             out.append(None)
             continue
-        k = objects[int(i)]
-        out.append((k, obs(i).get(k).float()))
+        k = objects[int(which)]
+        out.append((k, sent.get(k).float()))
     return out
 
 

@@ -120,6 +120,9 @@ tasks:
     env_id: PlugCharger-v1
     split: base
     max_episode_steps: 300
+    executor: {motion: screw, refine_aim: tcp}  # 0.5 mm of clearance: the demos' own key poses replay
+                               # 10/20 with mplib's screw motions and re-aims from the tcp, 4/20 by
+                               # straight lines (BENCHMARKS.md, "The executor replaying")
     instruction: plug the charger into the wall socket
     paraphrases:
       - insert the charger plug into the receptacle

@@ -108,6 +108,11 @@ def main(argv=None) -> int:
     parser.add_argument("--refine", type=int, default=3,
                         help="closed loop on the held object: the executor's refine_held, corrections per key "
                              "pose (0: that column is skipped)")
+    parser.add_argument("--motion", default="straight", choices=["straight", "screw"],
+                        help="how the executor reaches a key pose (ExecutorConfig.motion; a task's own "
+                             "executor settings in the suite file win)")
+    parser.add_argument("--refine-aim", default="target", choices=["target", "tcp"],
+                        help="what the closed loop's corrections move (ExecutorConfig.refine_aim; the suite's win)")
     args = parser.parse_args(argv)
 
     from topic_rl.data.buffers import ActionTargets
@@ -135,8 +140,10 @@ def main(argv=None) -> int:
             continue  # not generated: skipped unless asked for by name
         cfg = ActionTargets("keypose").keyframes
         cfg = KeyframeConfig(**{**cfg.__dict__, "rule": task.keyframes})
-        env = make_env(task, suite, executor=ExecutorConfig(refine_held=0))  # open loop
-        closed_env = make_env(task, suite, executor=ExecutorConfig(refine_held=args.refine)) if args.refine else None
+        env = make_env(task, suite, executor=ExecutorConfig(refine_held=0, motion=args.motion))  # open loop
+        closed_env = (make_env(task, suite, executor=ExecutorConfig(refine_held=args.refine, motion=args.motion,
+                                                               refine_aim=args.refine_aim))
+                      if args.refine else None)
         starts, lengths = episode_bounds(demos)
         n = min(args.demos, len(starts))
         counts, wins, closed, replay_steps, demo_steps = [], 0, 0, 0, 0

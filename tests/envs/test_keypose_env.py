@@ -120,3 +120,72 @@ def test_refine_held_puts_the_held_object_where_the_key_pose_puts_it():
     dist, angle = errors[4]
     assert dist < 0.0015 and angle < 0.015, errors
     assert dist < errors[0][0], errors
+
+
+def _screw_env(max_episode_steps=100):
+    return KeyPoseEnv(ManiSkillEnv("PickCube-v1", obs_mode="state_dict", control_mode="pd_joint_pos",
+                                   max_episode_steps=max_episode_steps), ExecutorConfig(motion="screw"))
+
+
+def test_screw_motion_reaches_a_key_pose_and_counts_its_control_steps():
+    env = _screw_env()
+    try:
+        check_env_specs(env)
+        td = env.reset(TensorDict({"episode_seed": torch.tensor(3)}, []))
+        target = env.tcp_pose().clone()
+        target[:3] += torch.tensor([0.06, -0.04, 0.03])
+        td["action"] = torch.cat([target, torch.tensor([-1.0])])
+        out = env.step(td)["next"]
+        dist, angle = pose_distance(env.tcp_pose(), target)
+        assert dist < 0.004 and angle < 0.05
+        steps = int(out["inner_steps"])
+        assert 6 < steps < 100  # a planned motion, then the 6 gripper steps
+        fingers = out["observation", "agent", "qpos"][-2:]
+        assert float(fingers.sum()) < 0.02  # closed on nothing
+        # a key pose the arm is already on still takes a control step
+        td = out.clone()
+        td["action"] = torch.cat([env.tcp_pose(), torch.tensor([-1.0])])
+        assert int(env.step(td)["next", "inner_steps"]) >= 1
+    finally:
+        env.close()
+
+
+def test_screw_motion_steps_count_toward_the_episode_limit():
+    env = _screw_env(max_episode_steps=10)
+    try:
+        td = env.reset(TensorDict({"episode_seed": torch.tensor(0)}, []))
+        target = env.tcp_pose().clone()
+        target[:3] += torch.tensor([0.3, 0.0, 0.0])
+        td["action"] = torch.cat([target, torch.tensor([1.0])])
+        out = env.step(td)["next"]
+        assert int(out["inner_steps"]) == 10
+        assert bool(out["truncated"]) and bool(out["done"])
+    finally:
+        env.close()
+
+
+def test_make_env_picks_the_controller_of_a_tasks_executor_motion():
+    """fsail15's PlugCharger is reached by screw motions (its suite entry): make_env builds it
+    on pd_joint_pos, and the other tasks on the suite's pd_ee_delta_pose."""
+    from topic_rl.envs import load_suite
+    from topic_rl.envs.factory import make_env
+
+    suite = load_suite("envs/fsail15.yaml")
+    for name, motion, mode in (("PlugCharger", "screw", "pd_joint_pos"), ("PickCube", "straight", "pd_ee_delta_pose")):
+        env = make_env(suite.task(name), suite, executor=ExecutorConfig())
+        try:
+            assert (env.cfg.motion, env.env.control_mode) == (motion, mode)
+        finally:
+            env.close()
+    dense = make_env(suite.task("PlugCharger"), suite)  # no executor: the dense policies' controller
+    try:
+        assert dense.control_mode == "pd_ee_delta_pose"
+    finally:
+        dense.close()
+
+
+def test_executor_motion_and_aim_are_checked():
+    with pytest.raises(ValueError, match="executor.motion"):
+        ExecutorConfig(motion="teleport")
+    with pytest.raises(ValueError, match="refine_aim"):
+        ExecutorConfig(refine_aim="object")

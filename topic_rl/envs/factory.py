@@ -14,7 +14,7 @@ import functools
 import torch
 from torchrl.envs import EnvBase, ParallelEnv
 
-from topic_rl.envs.keypose_env import ExecutorConfig, KeyPoseEnv
+from topic_rl.envs.keypose_env import MOTIONS, ExecutorConfig, KeyPoseEnv
 from topic_rl.envs.maniskill import ManiSkillEnv
 from topic_rl.envs.suite import Suite, TaskSpec
 
@@ -35,7 +35,9 @@ def make_env(
     ``instruction_id`` selects a paraphrase (default: the task's main instruction).
     ``executor`` wraps it in a :class:`~topic_rl.envs.keypose_env.KeyPoseEnv` (actions are
     key poses), with the task's own executor settings (its suite entry's ``executor``) over
-    it. ``overrides`` replace any of ``obs_mode``, ``control_mode``, ``max_episode_steps``.
+    it, and the controller its motion needs (``KeyPoseEnv``'s ``MOTIONS``: screw motions run on
+    ``pd_joint_pos``). ``overrides`` replace any of ``obs_mode``, ``control_mode``,
+    ``max_episode_steps``.
     """
     kwargs = dict(
         obs_mode=task.obs_mode,
@@ -43,7 +45,13 @@ def make_env(
         max_episode_steps=task.max_episode_steps,
     )
     kwargs.update(overrides)
+    action_dim = suite.action_dim
     try:
+        if executor is not None:
+            executor = dataclasses.replace(executor, **dict(task.executor))
+            if MOTIONS[executor.motion] != kwargs["control_mode"]:
+                # the key-pose env has its own action spec: the suite's dense width does not apply
+                kwargs["control_mode"], action_dim = MOTIONS[executor.motion], None
         env = ManiSkillEnv(
             task.env_id,
             num_envs=num_envs,
@@ -51,13 +59,13 @@ def make_env(
             render_mode=render_mode,
             instruction=task.instruction_id if instruction_id is None else instruction_id,
             num_instructions=len(suite.instructions),
-            action_dim=suite.action_dim,
+            action_dim=action_dim,
             env_kwargs=task.env_kwargs(),
             **kwargs,
         )
         if executor is None:
             return env
-        return KeyPoseEnv(env, dataclasses.replace(executor, **dict(task.executor)))
+        return KeyPoseEnv(env, executor)
     except ValueError as err:  # name the suite file and task the bad value came from
         raise ValueError(f"{suite.path}: task {task.name}: {err}") from None
 

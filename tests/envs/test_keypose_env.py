@@ -34,12 +34,13 @@ def test_executor_reaches_a_key_pose_and_counts_its_control_steps():
         env.close()
 
 
-def test_inner_steps_count_toward_the_episode_limit():
-    env = _env(max_episode_steps=10)
+@pytest.mark.parametrize("motion", ["straight", "screw"])
+def test_inner_steps_count_toward_the_episode_limit(motion):
+    env = _env(max_episode_steps=10) if motion == "straight" else _screw_env(max_episode_steps=10)
     try:
         td = env.reset(TensorDict({"episode_seed": torch.tensor(0)}, []))
         target = env.tcp_pose().clone()
-        target[:3] += torch.tensor([0.3, 0.0, 0.0])  # 30 control steps away
+        target[:3] += torch.tensor([0.3, 0.0, 0.0])  # 30 control steps away by straight lines
         td["action"] = torch.cat([target, torch.tensor([1.0])])
         out = env.step(td)["next"]
         assert int(out["inner_steps"]) == 10
@@ -146,20 +147,6 @@ def test_screw_motion_reaches_a_key_pose_and_counts_its_control_steps():
         td = out.clone()
         td["action"] = torch.cat([env.tcp_pose(), torch.tensor([-1.0])])
         assert int(env.step(td)["next", "inner_steps"]) >= 1
-    finally:
-        env.close()
-
-
-def test_screw_motion_steps_count_toward_the_episode_limit():
-    env = _screw_env(max_episode_steps=10)
-    try:
-        td = env.reset(TensorDict({"episode_seed": torch.tensor(0)}, []))
-        target = env.tcp_pose().clone()
-        target[:3] += torch.tensor([0.3, 0.0, 0.0])
-        td["action"] = torch.cat([target, torch.tensor([1.0])])
-        out = env.step(td)["next"]
-        assert int(out["inner_steps"]) == 10
-        assert bool(out["truncated"]) and bool(out["done"])
     finally:
         env.close()
 

@@ -8,7 +8,7 @@ checkpoint after every session to ``<out_root>/<method>/<shots>shot/seed<seed>``
 resumes at the first unfinished session. The base session is trained once per (suite, seed,
 policy and base-training settings, and ``base_tasks`` where set) in ``<out_root>/base/`` and
 shared by every method whose base session is the plain one (``Strategy.base_signature()``
-is ``None``; tsp/topic with ``base_prompts`` train and share their own).
+is ``None``; a strategy whose stage 1 differs names it there and gets a base of its own).
 """
 
 from __future__ import annotations

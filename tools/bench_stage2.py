@@ -19,13 +19,9 @@ session 0 served before 2026-12-24) and under ``prompts`` (``W_base``: what it s
 
 ``fresh / plain`` above 1 means that adding prompts to the frozen base encoder makes it worse
 before stage 2 trains anything; ``own / plain`` above 1 means stage 2 did not recover it.
-A run with ``base_prompts=true`` trained its encoder with prompts, so its own ``plain`` (no
-prompts at all) is not a policy it ever was: ``--reference`` names a run on the shared plain
-base (same suite and seed; the batches are the same, drawn by task slot) and adds
-``own_over_reference_plain``, its ``own`` over that run's ``plain``.
 Last line: JSON with the per-task losses and the mean ratios.
 
-    python tools/bench_stage2.py outputs/fsail15_low/topic/1shot/seed0 [--batches 4] [--reference RUN] [--episodes 5]
+    python tools/bench_stage2.py outputs/fsail15_low/topic/1shot/seed0 [--batches 4] [--episodes 5]
 """
 
 from __future__ import annotations
@@ -153,8 +149,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="a tsp/topic run folder of recipes/fsail.py")
     parser.add_argument("--batches", type=int, default=4, help="batches of 256 per task")
-    parser.add_argument("--reference", type=Path, default=None,
-                        help="a tsp/topic run on the shared plain base: own / its plain")
     parser.add_argument("--episodes", type=int, default=0,
                         help="also roll out every base task under own and prompts (0: no rollouts)")
     args = parser.parse_args()
@@ -162,23 +156,14 @@ def main() -> None:
     strategy, stream = load_run(args.run)
     losses = stage2_losses(strategy, stream, args.batches)
 
-    def mean_ratio(key: str, ref=losses) -> float:
-        return round(sum(r[key] / ref[t]["plain"] for t, r in losses.items()) / len(losses), 3)
+    def mean_ratio(key: str) -> float:
+        return round(sum(r[key] / losses[t]["plain"] for t, r in losses.items()) / len(losses), 3)
 
     out = {"run": str(args.run), "describe": strategy.describe(), "losses": losses,
            "fresh_over_plain": mean_ratio("fresh"), "prompts_over_plain": mean_ratio("prompts"),
            "own_over_plain": mean_ratio("own")}
     if all("shared" in r for r in losses.values()):
         out["shared_over_plain"] = mean_ratio("shared")
-    if args.reference is not None:
-        print(f"reference: {args.reference}", flush=True)
-        reference = stage2_losses(*load_run(args.reference), args.batches)
-        if reference.keys() != losses.keys():
-            raise SystemExit(f"{args.reference}: other base tasks than {args.run}; pass a run of the same suite")
-        out.update(reference=str(args.reference), reference_losses=reference,
-                   own_over_reference_plain=mean_ratio("own", reference))
-        if "shared_over_plain" in out:
-            out["shared_over_reference_plain"] = mean_ratio("shared", reference)
     if args.episodes:
         out["success"] = stage2_success(strategy, run_evaluator(args.run, args.episodes))
     print(json.dumps(out))

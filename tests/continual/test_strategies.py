@@ -208,30 +208,12 @@ def test_tsp_refuses_the_removed_gated_read_only_prompts_by_name(tiny_suite, enc
         _strategy("tsp", tiny_suite, encoder).describe()
 
 
-def test_tsp_base_prompts_are_trained_in_stage_one_and_seed_new_tasks(tiny_suite, demo_cache, encoder):
-    strategy = _strategy("tsp", tiny_suite, encoder, stage2_steps=10, base_prompts=True)
-    stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache)
-    base = stream.session(0)
-    strategy.begin_session(base)
-    assert list(strategy.slots) == ["PushCube", "PullCube"]  # the base tasks' prompts exist before stage 1
-    start = [p.detach().clone() for p in strategy.prompts.table.slots]
-    backbone = {k: p.detach().clone() for k, p in strategy.policy.named_parameters() if p.requires_grad}
-    strategy.fit(base)
-    after_stage1 = [p.detach().clone() for p in strategy.prompts.table.slots]
-    assert all(not torch.equal(a, b) for a, b in zip(start, after_stage1))  # trained with R and W_base
-    assert any(not torch.equal(backbone[k], p) for k, p in strategy.policy.named_parameters() if k in backbone)
-    strategy.end_session(base)
-    assert len(strategy.prompts.table) == 2  # stage 2 reuses the base tasks' slots
-    session = stream.session(1)
-    strategy.begin_session(session)
-    stage2 = torch.stack([p.detach().clone() for p in strategy.prompts.table.slots]).mean(0)
-    strategy._new_task(session.new_tasks[0])
-    assert torch.equal(strategy.prompts.table.slots[2].detach(), stage2)  # a new task starts at their mean
-    sig = strategy.base_signature()
-    assert sig["base_prompts"] and sig["num_prompts"] == 5
-    assert strategy.describe()["base_prompts"]
-    plain = _strategy("tsp", tiny_suite, encoder)
-    assert plain.base_signature() is None and "base_prompts" not in plain.describe()  # older runs resume
+def test_tsp_refuses_the_removed_base_prompts_by_name(tiny_suite, encoder):
+    with pytest.raises(ValueError, match="base_prompts was removed.*weight-scope.md"):
+        _strategy("tsp", tiny_suite, encoder, base_prompts=True)
+    # an older run folder's config names the old default (false), today's behaviour: it still loads
+    assert _strategy("topic", tiny_suite, encoder, base_prompts=False).describe() == \
+        _strategy("topic", tiny_suite, encoder).describe()
 
 
 def test_bench_stage2_losses_cover_the_shared_merged_head_and_leave_prompts_untouched(tiny_suite, demo_cache,
@@ -244,7 +226,7 @@ def test_bench_stage2_losses_cover_the_shared_merged_head_and_leave_prompts_unto
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
 
-    strategy = _strategy("topic", tiny_suite, encoder, stage2_steps=10, base_prompts=True)
+    strategy = _strategy("topic", tiny_suite, encoder, stage2_steps=10)
     stream = FSAILStream(tiny_suite, shots=1, seed=0, horizon=4, root=demo_cache)
     for session in stream:
         strategy.begin_session(session)
@@ -256,7 +238,7 @@ def test_bench_stage2_losses_cover_the_shared_merged_head_and_leave_prompts_unto
     assert list(losses) == ["PushCube", "PullCube"]  # the base tasks
     for row in losses.values():
         assert set(row) == {"plain", "prompts", "fresh", "own", "shared"}  # one shared head after session 1
-        assert row["plain"] != row["prompts"]  # a base trained with prompts depends on them
+        assert row["plain"] != row["prompts"]  # the prompts reach the frozen encoder
     assert all(torch.equal(a, b) for a, b in zip(prompts, strategy.prompts.table.slots))
     # --episodes: every base task rolled out under its own stage-2 head and under W_base, on real envs
     evaluator = Evaluator(tiny_suite, EvalConfig(episodes=1, repeats=1, num_workers=1, progress=False))

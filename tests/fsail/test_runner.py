@@ -173,18 +173,16 @@ def test_shot_seed_diagnostic_rolls_out_each_new_task_from_its_own_shots(tiny_su
     assert _run("finetune", tiny_suite, demo_cache, encoder, tmp_path, shot_seed_episodes=1)["shot_seed_success"] == rates
 
 
-# the base_prompts variant (TSP's own stage 1, an option) runs with -m slow, for the default suite's time
-@pytest.mark.parametrize("base_prompts", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_stage_two_is_the_same_whether_the_shared_base_was_trained_or_loaded(tiny_suite, demo_cache, encoder,
-                                                                             tmp_path, base_prompts):
+                                                                             tmp_path):
     # the first run trains the shared base (drawing many batches), the second loads it
     base = tmp_path / "base"
     for name in ("trained", "loaded"):
         _run("topic", tiny_suite, demo_cache, encoder, tmp_path / name, base_dir=base, stop_after=0,
-             stage2_steps=10, base_prompts=base_prompts)
+             stage2_steps=10)
     states = [torch.load(tmp_path / n / "checkpoint.pt", weights_only=False)["strategy"] for n in ("trained", "loaded")]
     stored = torch.load(base / "policy.pt", weights_only=False)
-    assert ("prompts" in stored) == base_prompts  # a base with prompts stores them with the policy
+    assert "prompts" not in stored  # the shared plain base: the policy's weights only
     pa, pb = (s["prompts"] for s in states)
     assert pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
     a, b = (s["graph"] for s in states)

@@ -45,13 +45,6 @@ new task's demos) are that task's own, as its prompts are, not a part of the sha
 - a task never chooses a template seeded after its session (``template_used`` is swapped
   per task, as PackNet does), so no other task acts differently because of them.
 
-``base_prompts=True`` (ours; SPEC 4 trains the prompts from stage 2 on) gives the base tasks
-their prompts already in stage 1: R, ``W_base`` and every base task's prompts are trained
-together, so the encoder learns to read prompt tokens, stage 2 starts from trained prompts,
-and a new task's prompts start from the mean of the prompts trained so far (not from
-noise). This base session is TSP's own (``base_signature``), not the one the other methods
-share.
-
 """
 
 from __future__ import annotations
@@ -90,7 +83,11 @@ TASK_HEADS = (False, True)
 # A run folder's config from before names the old value and still loads; any other is refused.
 _GATED = ("gated read-only prompts measured below full attention with key poses (mini 90.3 / 79.7 "
           "against 92.7 / 83.7 at 5 / 1 shots: docs/experiments/2026-12-24-refit-steps.md); leave it out")
-REMOVED_OPTIONS = {"prompt_attention": ("full", _GATED), "prompt_gate": (False, _GATED)}
+_BASE_PROMPTS = ("the base tasks' prompts trained in stage 1 measured no gain with key poses (mini 98.7 / 89.7 "
+                 "against 98.7 / 86.7 at 5 / 1 shots) and cost a base session of its own: "
+                 "docs/experiments/2026-12-24-weight-scope.md; leave it out")
+REMOVED_OPTIONS = {"prompt_attention": ("full", _GATED), "prompt_gate": (False, _GATED),
+                   "base_prompts": (False, _BASE_PROMPTS)}
 
 
 class TSP(Strategy):
@@ -105,7 +102,6 @@ class TSP(Strategy):
         task_heads: keep one head per seen task instead of one shared head (module docstring).
         weight_scope: which parameters are a task's W: ``"head"`` | ``"head+last_block"`` |
             ``"all"`` (module docstring).
-        base_prompts: train the base tasks' prompts in stage 1 too (module docstring).
         lookup_margin: the task lookup's margin rule (picks closer than this are counted as
             ambiguous in ``results.json``; 0: off).
         own_templates: key-pose templates seeded in an incremental session are its task's own
@@ -123,7 +119,7 @@ class TSP(Strategy):
                  stage2_steps: int | None = None, descriptor_samples: int = 512,
                  lambda1: float = 0.2, lambda2: float = 0.8, relation: str = "similarity",
                  temperature: float = 0.1, ces_normalize: bool = False, task_heads: bool = False,
-                 weight_scope: str = "head", base_prompts: bool = False,
+                 weight_scope: str = "head",
                  lookup_margin: float = 0.0, own_templates: bool = True, refit_steps: int | None = None,
                  refit_lr: float = 1e-3, **kwargs):
         for option in sorted(REMOVED_OPTIONS.keys() & kwargs.keys()):
@@ -136,7 +132,6 @@ class TSP(Strategy):
         self.num_prompts, self.projection = num_prompts, projection
         self.prompts = TaskSpecificPrompts(num_prompts, width, task_key=TASK_KEY)
         self.fusion = PromptFusion(width, num_prompts, projection)
-        self.base_prompts = base_prompts
         self.lookup = InstructionTaskLookup(instructions_of(policy), encoder, out_key=TASK_KEY, margin=lookup_margin)
         self.graph = TaskRelationGraph(relation, temperature)
         self.lambda1, self.lambda2, self.ces_normalize = lambda1, lambda2, ces_normalize
@@ -180,10 +175,7 @@ class TSP(Strategy):
                               task_key=TASK_KEY).eval()
 
     def _new_task(self, task) -> int:
-        init = None
-        if self.base_prompts and len(self.prompts.table):  # start where the encoder has seen prompts
-            init = torch.stack(list(self.prompts.table.slots)).mean(0)
-        slot = self.prompts.add_task(init)
+        slot = self.prompts.add_task()
         # every wording the suite gives the task; its observations' layout once its data is seen
         self.lookup.register(slot, [task.instruction_id, *task.paraphrase_ids])
         self.slots[task.name] = slot
@@ -225,10 +217,6 @@ class TSP(Strategy):
         super().begin_session(session)
         if before is not None and session.index > 0:
             self._share_new_templates(head, templates & ~before)
-        if session.index == 0 and self.base_prompts:  # stage 1 trains the base tasks' prompts too
-            for task in session.new_tasks:
-                if task.name not in self.slots:
-                    self._new_task(task)
 
     @torch.no_grad()
     def _share_new_templates(self, head, slots: torch.Tensor) -> None:
@@ -249,20 +237,9 @@ class TSP(Strategy):
                 flat[name][slots] = own[name][slots]
             weights.update(flat.unflatten_keys("."))
 
-    def train_module(self, session) -> nn.Module:
-        if session.index == 0 and self.base_prompts:
-            return self._task_policy()
-        return super().train_module(session)
-
-    def trainable(self, session) -> list[nn.Parameter]:
-        params = super().trainable(session)
-        if session.index == 0 and self.base_prompts:
-            params += [p for p in [*self.prompts.parameters(), *self.fusion.parameters()] if p.requires_grad]
-        return params
-
     def fit(self, session, checkpoint=None) -> dict:
         if session.index == 0:
-            return super().fit(session, checkpoint)  # stage 1 (with the base tasks' prompts if base_prompts)
+            return super().fit(session, checkpoint)  # stage 1: the plain base policy
         self._freeze_backbone()
         part = session.partition
         for task in session.new_tasks:  # stage 3, each new task on its own shots
@@ -283,7 +260,7 @@ class TSP(Strategy):
             part = session.partition
             for task in session.new_tasks:
                 view = SessionPartition(0, {task.name: part.task_buffer(task.name)}, part.generator)
-                slot = self.slots[task.name] if task.name in self.slots else self._new_task(task)
+                slot = self._new_task(task)
                 self._train_task(task, slot, view, self.stage2_cfg, self.w_base,
                                  self.projection != "avg", 0)
             self.fusion.requires_grad_(False)
@@ -387,24 +364,6 @@ class TSP(Strategy):
         return self.policy_with([self._with_templates(w, t) for w, t in zip(heads, self.slot_templates)])
 
     # ------------------------------------------------------------------ state
-    def base_signature(self) -> dict | None:
-        if not self.base_prompts:
-            return None  # stage 1 is the plain base policy every method shares
-        return {"base_prompts": True, "num_prompts": self.num_prompts, "projection": self.projection}
-
-    def base_state(self) -> dict:
-        if not self.base_prompts:
-            return super().base_state()
-        return {"policy": self.policy.state_dict(), "prompts": self.prompts.state_dict(),
-                "fusion": self.fusion.state_dict()}
-
-    def load_base_state(self, state: dict) -> None:
-        if not self.base_prompts:
-            return super().load_base_state(state)
-        self.policy.load_state_dict(state["policy"])
-        self.prompts.load_state_dict(state["prompts"])
-        self.fusion.load_state_dict(state["fusion"])
-
     def state_dict(self) -> dict:
         return {**super().state_dict(), "prompts": self.prompts.state_dict(),
                 "fusion": self.fusion.state_dict(), "lookup": self.lookup.state_dict(),
@@ -450,8 +409,6 @@ class TSP(Strategy):
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
                "stage2_steps": self.stage2_cfg.steps, "task_heads": self.task_heads,
                "weight_scope": self.weight_scope}
-        if self.base_prompts:
-            out["base_prompts"] = True
         if self.lookup.margin:  # absent by default: older runs resume
             out["lookup_margin"] = self.lookup.margin
         if self.own_templates:  # changes what every key-pose run does: runs from before it do not resume

@@ -12,7 +12,6 @@ options:
   ces_normalize: false   # true: divide the merge by its coefficient sum (ours; the paper's is unnormalised)
   task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
   weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)
-  base_prompts: false    # true: the base tasks' prompts are trained in stage 1 too, with R and W_base (ours)
   lookup_margin: 0.0     # > 0: a task pick whose score beats the runner-up by less is counted ambiguous (results.json)
   own_templates: true    # key-pose templates seeded in an incremental session are its task's own: kept out of the merge, refit to it, hidden from earlier tasks (ours)
   refit_steps: 600       # own_templates: BC steps fitting the new task's prompts and own templates to the merged head (null: session.steps; 0: none); 600 measured above 150 and 1200 on mini (BENCHMARKS.md)

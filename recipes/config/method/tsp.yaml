@@ -7,6 +7,5 @@ options:
   descriptor_samples: 512
   task_heads: false      # true: each seen task keeps the head of its own session (ours; the paper shares one)
   weight_scope: head     # W of a task: head | head+last_block | all (SPEC 3)
-  base_prompts: false    # true: the base tasks' prompts are trained in stage 1 too, with R and W_base (ours)
   lookup_margin: 0.0     # > 0: a task pick whose score beats the runner-up by less is counted ambiguous (results.json)
   own_templates: true    # key-pose templates seeded in an incremental session are its task's own: later fine-tuning leaves them alone, earlier tasks never choose them (ours)

@@ -146,8 +146,11 @@ def test_topic_task_heads_keep_each_tasks_policy_after_its_session(tiny_suite, d
             new_obs = session.partition.sample(8).tensordicts[0].clone()
     assert len(strategy.slot_weights) == len(strategy.graph) == 3
     policy = strategy.eval_policy()
-    # a base task still acts with its own stage-2 head: its actions did not change in session 1
+    # a base task still acts with W_base, as session 0 served it: its actions did not change in session 1
     assert torch.equal(policy(base_obs.clone())["action_chunk"], after_base)
+    plain = strategy.policy_with(strategy.w_base)
+    assert torch.equal(plain(base_obs.clone())["action_chunk"], after_base)
+    assert strategy.describe()["base_task_head"] == "w_base"
     # the new task acts with the CES merge, as the shared head would
     shared = strategy.policy_with(strategy.current)
     assert torch.equal(policy(new_obs.clone())["action_chunk"], shared(new_obs.clone())["action_chunk"])

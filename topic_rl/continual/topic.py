@@ -19,9 +19,11 @@ it; ``tsp`` (the ablation) uses the newest trained ``W_j`` and fine-tunes it onw
 instruction (its suite wordings registered) and the observation's layout
 (:class:`~topic_rl.modules.tsp.InstructionTaskLookup`).
 
-``task_heads=True`` (ours, not the paper's eq. 4) keeps instead the head each task got in the
-session it was learned: ``W_i`` for a base task, the merge ``W_hat_j`` (``topic``) or ``W_j``
-(``tsp``) for an incremental one. The instruction lookup that picks a task's prompts picks its
+``task_heads=True`` (ours, not the paper's eq. 4) keeps instead the head each task was served
+at the end of the session it was learned in: ``W_base`` for a base task (as above; until
+2026-12-25 its stage-2 ``W_i``, which served fsail15's base tasks worse: 0.68 against 0.76
+after session 0, BENCHMARKS.md), the merge ``W_hat_j`` (``topic``) or ``W_j`` (``tsp``) for an
+incremental one. The instruction lookup that picks a task's prompts picks its
 head too, so with R frozen a seen task's policy never changes after its session.
 
 "Head" above is W of ``weight_scope`` (SPEC 3): ``"head"`` (default), ``"head+last_block"``
@@ -265,7 +267,7 @@ class TSP(Strategy):
                                  self.projection != "avg", 0)
             self.fusion.requires_grad_(False)
             self.current = self.w_base.clone()
-            self.slot_weights = [w.clone() for w in self.graph.weights]
+            self.slot_weights = [self.w_base.clone() for _ in self.graph.weights]  # what session 0 serves
             self.slot_templates = [used.clone() for _ in self.graph.weights] if used is not None else []
         else:
             owned = self.own_templates and used is not None
@@ -409,6 +411,8 @@ class TSP(Strategy):
         out = {**super().describe(), "num_prompts": self.num_prompts, "projection": self.projection,
                "stage2_steps": self.stage2_cfg.steps, "task_heads": self.task_heads,
                "weight_scope": self.weight_scope}
+        if self.task_heads:  # a base task keeps W_base (2026-12-25): task_heads runs from before do not resume
+            out["base_task_head"] = "w_base"
         if self.lookup.margin:  # absent by default: older runs resume
             out["lookup_margin"] = self.lookup.margin
         if self.own_templates:  # changes what every key-pose run does: runs from before it do not resume

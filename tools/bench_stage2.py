@@ -8,7 +8,7 @@ fixed batches of that task's demos under four policies:
 - ``plain``: the base policy, no prompts (``W_base``);
 - ``fresh``: fresh prompts (the stage's starting point: random) and ``W_base``;
 - ``prompts``: the task's trained prompts with ``W_base``;
-- ``own``: the task's trained prompts with its own stage-2 ``W_i`` (what session 0 evaluates);
+- ``own``: the task's trained prompts with its own stage-2 ``W_i`` (its node in the task graph);
 - ``shared`` (from a checkpoint after session 1 on, one shared head): the task's prompts with
   the head every seen task acts with at that checkpoint (``topic``: the CES merge).
 
@@ -120,7 +120,7 @@ def stage2_losses(strategy, stream, batches: int = 4, batch_size: int = 256) -> 
             row["fresh"] = loss(module)
             for p, value in zip(params, trained):
                 p.copy_(value)
-        with strategy.slot_weights[slot].to_module(policy):
+        with strategy.graph.weights[slot].to_module(policy):  # its stage-2 node W_i
             row["own"] = loss(module)
         if strategy.sessions_done > 1 and not strategy.task_heads:
             with strategy.current.to_module(policy):
@@ -136,7 +136,8 @@ def stage2_success(strategy, evaluator) -> dict[str, dict[str, float]]:
     base = [t for t in evaluator.suite.tasks if t.split == "base"]
     out = {}
     for label, own in (("own", True), ("prompts", False)):
-        heads = [w if own and slot < len(base) else strategy.w_base for slot, w in enumerate(strategy.slot_weights)]
+        heads = [strategy.graph.weights[slot] if own and slot < len(base) else strategy.w_base
+                 for slot in range(len(strategy.slot_weights))]
         if strategy.slot_templates:  # own templates: the base session's, as session 0 served them
             heads = [strategy._with_templates(w, strategy.slot_templates[0]) for w in heads]
         rates = evaluator.evaluate(strategy.policy_with(heads), base, identify=strategy.identify)

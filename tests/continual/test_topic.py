@@ -100,8 +100,8 @@ def test_topic_without_own_templates_serves_the_papers_merge(tiny_suite, demo_ca
 
 
 @pytest.mark.parametrize("task_heads", [False, True])
-def test_topic_base_tasks_after_session_0_act_with_w_base_or_their_own_head(tiny_suite, demo_cache, encoder,
-                                                                            task_heads):
+def test_topic_base_tasks_after_session_0_act_with_w_base_not_their_stage_two_head(tiny_suite, demo_cache, encoder,
+                                                                                  task_heads):
     strategy = _strategy(tiny_suite, encoder, task_heads=task_heads)
     session = next(iter(FSAILStream(tiny_suite, shots=1, seed=0, horizon=ActionTargets("keypose", 1),
                                     root=demo_cache)))
@@ -112,14 +112,14 @@ def test_topic_base_tasks_after_session_0_act_with_w_base_or_their_own_head(tiny
     for task in session.new_tasks:
         slot, obs = strategy.slots[task.name], session.partition.task_buffer(task.name)[:16]
         templates = strategy.slot_templates[slot]
-        shared = strategy.policy_with(strategy._with_templates(strategy.w_base, templates))
-        own = strategy.policy_with(strategy._with_templates(strategy.slot_weights[slot], templates))
+        served = strategy.policy_with(strategy._with_templates(strategy.w_base, templates))
+        stage2 = strategy.policy_with(strategy._with_templates(strategy.graph.weights[slot], templates))
         out = policy(obs.clone())
         assert (out["task_index"] == slot).all()  # its own prompts either way
-        served, other = (own, shared) if task_heads else (shared, own)
+        # one head (the paper's) or each task its own: a base task keeps what session 0 serves, W_base
         assert torch.equal(out["action_chunk"], served(obs.clone())["action_chunk"]), task.name
-        # stage 2 moved the task's head away from W_base: the two readings act differently
-        assert not torch.equal(out["action_chunk"], other(obs.clone())["action_chunk"]), task.name
+        # stage 2 moved the task's node W_i away from W_base: serving it would act differently
+        assert not torch.equal(out["action_chunk"], stage2(obs.clone())["action_chunk"]), task.name
 
 
 def test_bench_merge_fit_scores_each_head_on_shots_and_held_out_demos(tiny_suite, demo_cache, encoder):

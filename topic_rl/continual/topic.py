@@ -22,7 +22,7 @@ instruction (its suite wordings registered) and the observation's layout
 ``task_heads=True`` (ours, not the paper's eq. 4) keeps instead the head each task was served
 at the end of the session it was learned in: ``W_base`` for a base task (as above; until
 2026-12-25 its stage-2 ``W_i``, which served fsail15's base tasks worse: 0.68 against 0.76
-after session 0, BENCHMARKS.md), the merge ``W_hat_j`` (``topic``) or ``W_j`` (``tsp``) for an
+after session 0: docs/experiments/2026-12-25-topic-new-tasks.md), the merge ``W_hat_j`` (``topic``) or ``W_j`` (``tsp``) for an
 incremental one. The instruction lookup that picks a task's prompts picks its
 head too, so with R frozen a seen task's policy never changes after its session.
 

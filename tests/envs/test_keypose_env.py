@@ -151,6 +151,32 @@ def test_screw_motion_reaches_a_key_pose_and_counts_its_control_steps():
         env.close()
 
 
+def test_screw_motion_that_mplib_cannot_time_holds_the_arm():
+    """mplib raises where TOPP cannot time a screw path (met replaying StackPyramid): the key
+    pose is then one that finds no plan, and the arm holds through the settle steps."""
+    env = _screw_env()
+    try:
+        td = env.reset(TensorDict({"episode_seed": torch.tensor(3)}, []))
+        start = env.tcp_pose().clone()
+        planner = env._screw_planner().planner
+        calls = []
+
+        def fail(*args, **kwargs):
+            calls.append(1)
+            raise RuntimeError("Fail to parameterize path")
+
+        planner.plan_screw = fail
+        target = start.clone()
+        target[:3] += torch.tensor([0.06, 0.0, 0.0])
+        td["action"] = torch.cat([target, torch.tensor([1.0])])
+        out = env.step(td)["next"]
+        assert len(calls) == 2  # tried twice, as ManiSkill's solvers do
+        assert int(out["inner_steps"]) >= 1 + env.cfg.settle_steps
+        assert pose_distance(env.tcp_pose(), start)[0] < 0.01  # held where it was
+    finally:
+        env.close()
+
+
 def test_make_env_picks_the_controller_of_a_tasks_executor_motion():
     """fsail15's PlugCharger is reached by screw motions (its suite entry): make_env builds it
     on pd_joint_pos, and the other tasks on the suite's pd_ee_delta_pose."""

@@ -324,14 +324,18 @@ class KeyPoseEnv(EnvBase):
 
     def _screw_path(self, target: torch.Tensor) -> list:
         """The arm's joint targets along mplib's screw motion to ``target`` (world tcp pose),
-        one per control step; none where it finds no plan (the arm then holds: the settle
+        one per control step; none where it finds no plan or cannot time the one it finds
+        (mplib's ``RuntimeError``; the arm then holds: the settle
         steps count, so a policy that keeps asking for an unreachable pose runs out its
         episode instead of looping for free)."""
         solver = self._screw_planner()
         pose = target.double().cpu().numpy()
         qpos = solver.robot.get_qpos().cpu().numpy()[0]
         for _ in range(2):  # ManiSkill's solvers try twice: mplib's screw integrator gives up at times
-            result = solver.planner.plan_screw(pose, qpos, time_step=self.env.base_env.control_timestep)
+            try:
+                result = solver.planner.plan_screw(pose, qpos, time_step=self.env.base_env.control_timestep)
+            except RuntimeError:  # mplib raises where it cannot time a path (TOPP): no plan either
+                continue
             if result["status"] == "Success" and len(result["position"]):
                 return list(result["position"])
         return []

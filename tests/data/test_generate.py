@@ -171,3 +171,17 @@ def test_killed_generation_leaves_no_worker_generating(tmp_path, tiny_suite_path
     while any(_alive(p) for p in workers) and time.time() < deadline:
         time.sleep(0.5)
     assert not any(_alive(p) for p in workers), "a worker outlived the killed generation"
+
+
+def test_demo_key_follows_only_the_solution_modules_a_task_uses():
+    """A task solved by one of our planners is keyed by its own module and the package modules
+    it imports: editing PokeCube's planner regenerates PokeCube, not DrawSVG or the peg."""
+    from topic_rl.envs import load_suite
+
+    suite = load_suite("envs/fsail15.yaml")
+    names = {t.name: {p.name for p in gen._source_files(t)} for t in suite.tasks}
+    assert {"poke_cube.py", "_planning.py"} <= names["PokeCube"]
+    assert "roll_ball.py" not in names["PokeCube"] and "draw_svg.py" not in names["PokeCube"]
+    assert {"draw_svg.py", "draw_triangle.py"} <= names["DrawSVG"]  # it reads the triangle's constants
+    assert "poke_cube.py" not in names["PegInsertionSide"]
+    assert names["PickCube"] == {"maniskill_fixes.py", "pick_cube.py"}  # ManiSkill's planner

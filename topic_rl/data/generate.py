@@ -27,6 +27,7 @@ import io
 import json
 import multiprocessing as mp
 import os
+import re
 import shutil
 import signal
 import sys
@@ -79,6 +80,23 @@ class TaskReport:
         return self.converted / max(self.planner_successes, 1)
 
 
+def _solution_modules(path: Path, package: Path) -> list[Path]:
+    """``path`` and, when it lies in our solutions ``package``, the package's modules it
+    imports, transitively (``topic_rl.envs.solutions.<name>`` in its source), sorted."""
+    if path.parent != package:
+        return [path]
+    found, todo = set(), [path]
+    while todo:
+        module = todo.pop()
+        if module in found:
+            continue
+        found.add(module)
+        for name in re.findall(r"topic_rl\.envs\.solutions\.(\w+)", module.read_text()):
+            if (package / f"{name}.py").is_file():
+                todo.append(package / f"{name}.py")
+    return sorted(found)
+
+
 def _source_files(task) -> list[Path]:
     """Files of code whose behaviour the task's demos depend on (beyond ManiSkill's version)."""
     import importlib.util
@@ -93,8 +111,9 @@ def _source_files(task) -> list[Path]:
     solve = solutions().get(task.env_id)
     if solve is not None:
         path = Path(inspect.getsourcefile(solve))
-        # one of ours: the whole package (solutions share planning helpers)
-        files += sorted(Path(ours.__file__).parent.glob("*.py")) if path.parent == Path(ours.__file__).parent else [path]
+        # one of ours: its module and the package's modules it imports (planning helpers, another
+        # solution's constants), so that editing one solution regenerates only what uses it
+        files += _solution_modules(path, Path(ours.__file__).parent)
     spec = gym.registry.get(task.env_id)
     entry = getattr(spec, "entry_point", None)
     if isinstance(entry, str) and entry.startswith("topic_rl."):

@@ -44,8 +44,12 @@ FINGER_LENGTH = 0.025
 GRASP_OFFSETS_X = (-0.09, -0.06, -0.03)
 """Grasp points along the peg to try, relative to its centre (negative: towards the tail);
 grasping near the tail keeps the arm out of its far, low reach limit during the push."""
-LIFT_HEIGHT = 0.06
-"""How far the peg is lifted to pass over the cube."""
+LIFT_HEIGHT = 0.08
+"""How far the peg is lifted off the table after the grasp."""
+CARRY_HEIGHT = 0.03
+"""The peg head's height above the push line when carried behind the cube: not the lift's, so
+that a key-pose policy can tell "lifted" from "carried" by the tcp's height alone (the object
+shift of training redraws where the cube lies from the peg, the other thing that tells them apart)."""
 PUSH_HEIGHT = 0.008
 """Peg clearance above its resting height while pushing (avoids dragging on the table)."""
 PRE_PUSH_GAP = 0.035
@@ -70,10 +74,9 @@ def _carry_and_push_poses(
     push_z = base_env.peg_half_width + PUSH_HEIGHT
     start_head = np.array([cube_p[0] - half - PRE_PUSH_GAP, cube_p[1], push_z])
     end_head = np.array([goal_p[0] - half, cube_p[1], push_z])
-    up = np.array([0.0, 0.0, LIFT_HEIGHT])
     heads = [
-        sapien.Pose(head_pose.p + up, head_pose.q),
-        sapien.Pose(start_head + up, head_pose.q),
+        sapien.Pose(head_pose.p + np.array([0.0, 0.0, LIFT_HEIGHT]), head_pose.q),
+        sapien.Pose(start_head + np.array([0.0, 0.0, CARRY_HEIGHT]), head_pose.q),
         sapien.Pose(start_head, head_pose.q),
         sapien.Pose(end_head, head_pose.q),
     ]

@@ -139,6 +139,8 @@ tasks:
     max_episode_steps: 400
     keyframes: path_error      # the first cube is pushed along a turning path with closed fingers: PerAct's
                                # stops replay 1/20, waypoints within 5 mm of the path 5/10 (BENCHMARKS.md)
+    executor: {motion: screw}  # the push turns the hand as mplib's screw motions do: the demos' own key poses
+                               # replay 16/20 (closed loop 14/20), by straight lines 11/20 (BENCHMARKS.md)
     instruction: stack the three cubes into a pyramid
     paraphrases:
       - build a pyramid out of the three blocks

@@ -592,6 +592,30 @@ def test_a_toward_frame_turns_a_strike_with_the_goals_direction():
     assert plain.template_used.sum() == 2
 
 
+def test_one_demo_of_a_strike_on_the_line_is_seeded_in_the_toward_frame():
+    """From one demo both the world's axes and the frame facing the goal fit a run-up 8 cm
+    behind the ball; the run-up lies on the line through ball and goal, so the toward frame
+    wins the tie, and the learned run-up turns with the goal's direction. A key pose off that
+    line keeps the world's axes."""
+    goal = torch.tensor([[0.5, -0.8]])  # off to one side: the two frames' axes differ
+    obs = _ball_and_goal(goal)
+    ball = obs["extra", "ball_pose"][:, :3]
+    line = torch.nn.functional.normalize(goal - ball[:, :2], dim=-1)
+    down = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
+    side = torch.stack([-line[:, 1], line[:, 0]], -1)
+    for offset, toward in ((-0.08 * line, True), (-0.08 * line + 0.05 * side, False)):
+        target = torch.cat([ball[:, :2] + offset, ball[:, 2:], down, torch.ones(1, 1)], -1)[:, None]
+        part = TensorDict({"observation": obs, "action_chunk": target, "episode": torch.zeros(1, dtype=torch.long),
+                           "keyframe": torch.ones(1, dtype=torch.long)}, [1])
+        head = KeyPoseHead(width=32, prototypes=8, anchors=False, toward_frames=True)
+        assert head._seed_templates([part]) == [0]
+        pos = head.proto_pos[0]
+        if toward:  # x along ball -> goal: 8 cm back, nothing sideways
+            assert torch.allclose(pos, torch.tensor([-0.08, 0.0, 0.0]), atol=1e-5)
+        else:  # the world's axes: the offset as it lies
+            assert torch.allclose(pos[:2], (offset)[0], atol=1e-5)
+
+
 def test_a_template_covers_a_new_key_pose_only_through_its_own_kind_of_frame():
     """One demo's grasp whose yaw, in the frame facing the other cube, happens to match a base
     template is not covered by it (the object shift breaks that match in training, and the

@@ -86,6 +86,8 @@ AXES_OF_KIND = (ANY_AXES, OBJECT_AXES, TCP_AXES, ANY_AXES)  # by WORLD/OWN/TCP/T
 KIND_OF_AXES = (WORLD_KIND, TCP_KIND, OWN_KIND)  # the seed column a template covers through, by its axes
 TCP_AXES_RADIUS = 0.01  # m: a key pose this close to the tcp is seeded in the tcp's own axes too
 TOWARD_MIN_OFFSET = 0.02  # m: a key pose this close to a frame's vertical axis is seeded in no toward frame there
+TOWARD_ALIGNED = 0.25  # a toward seed whose sideways offset is at most this share of its offset along the frame's x
+# axis lies on the line through the two objects (a strike's run-up behind the ball): it wins a tie with the world's axes
 SAME_BODY_RADIUS = 1e-5  # m: an entry at the held object's position (to float error) is that object
 LIFT_RADIUS = 0.02  # m: a key pose sent holding something this close to the tcp in the table's plane lifts or lowers it
 KEYPOSE_TEMPLATE_PARAMS = ("proto_pos", "proto_rot", "proto_gripper", "template_frame")  # a template's parameters
@@ -513,8 +515,12 @@ class KeyPoseHead(ChunkHead):
             covered = fit(seeds, opens[cand].repeat_interleave(width), cand, kinds) <= tolerance  # [C * V, C]
             which = torch.unique(demo[cand], return_inverse=True)[1]  # [C]: each candidate's demo
             demos = (covered.float() @ torch.nn.functional.one_hot(which).float() > 0).sum(-1).view(-1, width)
-            eligible = masks[cand].reshape(-1) & ((kinds == WORLD_KIND) | (demos > demos[:, :1]).reshape(-1))
-            best = int(covered.sum(-1).masked_fill(~eligible, -1).argmax())
+            # a toward seed on the line through its two objects competes too, and wins a tie:
+            # one demo cannot tell the world's axes from the line's, and a key pose that lies
+            # on the line by chance is unlikely (RollBall's run-up and strike)
+            aligned = (kinds == TOWARD_KIND) & (seeds[:, 1].abs() <= TOWARD_ALIGNED * seeds[:, 0].abs())
+            eligible = masks[cand].reshape(-1) & ((kinds == WORLD_KIND) | aligned | (demos > demos[:, :1]).reshape(-1))
+            best = int((covered.sum(-1) + 0.5 * aligned).masked_fill(~eligible, -1).argmax())
             i, seed = int(cand[best // width]), offsets[cand[best // width], best % width]
             self.proto_pos[slot] = seed[:3]
             self.proto_rot[slot] = matrix_to_rotation_6d(quat_to_matrix(standardize(seed[3:])))

@@ -75,7 +75,10 @@ def run(cfg: DictConfig) -> float:
     signature = strategy.base_signature()
     if signature is not None:  # a method-specific base session gets its own folder
         extra.append(signature)
-    base_key = config_hash(suite_text, cfg.seed, cfg.policy, cfg.train, *extra)
+    base_policy = cfg.policy  # toward frames in the sessions only: the base trains as without them, and is shared
+    if cfg.policy.get("keypose_toward_frames") == "sessions":
+        base_policy = OmegaConf.merge(cfg.policy, {"keypose_toward_frames": False})
+    base_key = config_hash(suite_text, cfg.seed, base_policy, cfg.train, *extra)
     base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
     write_base_fingerprint(base_dir, cfg, suite)
     # settings that change no result, and wordings at its default (runs from before it resume)

@@ -114,6 +114,7 @@ def main(argv=None) -> int:
     from topic_rl.data.store import load_demos
     from topic_rl.envs import load_suite
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.modules.keypose_head import set_session_frames
     from topic_rl.modules.text import FrozenTextEncoder
 
     torch.set_num_threads(1)
@@ -137,7 +138,8 @@ def main(argv=None) -> int:
     policy = make_cfg_policy(cfg, suite, encoder)
     if saved is not None:  # the tokenizer takes the saved policy's registered entries with it
         policy.load_state_dict(saved["policy"])
-    if args.base_policy and not args.load_policy:
+    if args.base_policy and not args.load_policy:  # an incremental session of that base
+        set_session_frames(policy, incremental=True)
         fit_normalization(policy, part, encoder, actions=False)
     elif not args.load_policy:
         fit_normalization(policy, part, encoder, actions=True)

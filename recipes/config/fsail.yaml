@@ -24,7 +24,7 @@ policy:
   keypose_anchors: held  # keypose: the head may move an object frame instead of the tcp: held (only an object the fingers hold) | holding (the held object whenever there is one: better trained alone, no gain in the fsail15 base: BENCHMARKS.md, "Anchoring the held object") | true (any object) | false
   keypose_templates: seeded  # keypose: the candidate templates: seeded (only those seeded from demos so far) | all
   keypose_held_frames: false  # keypose: the object in the fingers may be a reference frame (true) or not
-  keypose_toward_frames: false  # keypose: also frames at each object or goal facing another one (true: RollBall's strike from 5 demos, but mini's 1-shot grid lower; BENCHMARKS.md, the diagonal)
+  keypose_toward_frames: false  # keypose: also frames at each object or goal facing another one: true | sessions (the incremental sessions only; the base is the one without) | false (true: RollBall's strike from 5 demos, but mini's 1-shot grid lower; BENCHMARKS.md, the diagonal)
   keypose_min_move: [0.005, 0.05]  # keypose: pass over a first key pose this close (m, rad) to the current tcp pose with the gripper unchanged (null: never)
   positions: tcp         # tcp: the state tokenizer sees frame positions relative to the tcp (translation-invariant choices) | world
   joint_velocities: null   # read agent/qvel: null = not for keypose (each query sees a settled arm, demos pass their key frames moving: BENCHMARKS.md, the diagonal), yes for dense | true | false

@@ -20,11 +20,11 @@ def encoder():
 
 
 def _run(method, suite, cache, encoder, out, base_dir=None, stop_after=None, shot_seed_episodes=0,
-         action="dense", base_threads=None, **options):
+         action="dense", base_threads=None, keypose_options=None, **options):
     torch.manual_seed(0)
     horizon = 4 if action == "dense" else 1
     # key poses as the recipes run them: the scene seen from the gripper, chosen templates
-    keypose = {} if action == "dense" else dict(positions="tcp")
+    keypose = {} if action == "dense" else dict(positions="tcp", **(keypose_options or {}))
     policy = make_policy(suite.instructions, encoder, (), action_dim=7, horizon=horizon, width=32, depth=1,
                          action=action, **keypose)
     strategy = make_strategy(method, policy, encoder, base=BCConfig(steps=40, batch_size=32, progress=False),
@@ -94,6 +94,25 @@ def test_base_threads_apply_while_the_base_session_trains_and_are_restored(tiny_
         assert torch.get_num_threads() == before
     with pytest.raises(ValueError, match="base_threads must be >= 0"):
         run_fsail(None, None, None, out_dir=tmp_path / "bad", base_threads=-1)
+
+
+@pytest.mark.slow  # a key-pose run (about 20 s)
+def test_toward_frames_in_the_sessions_only_are_off_while_the_base_seeds_and_trains(tiny_suite, demo_cache,
+                                                                                  encoder, tmp_path, monkeypatch):
+    from topic_rl.continual.base import Strategy
+    from topic_rl.modules.keypose_head import KeyPoseHead
+
+    seen, begin = [], Strategy.begin_session
+
+    def recording_begin(self, session):  # where the session seeds its templates
+        head = next(m for m in self.policy.modules() if isinstance(m, KeyPoseHead))
+        seen.append((session.index, head.toward_frames))
+        return begin(self, session)
+
+    monkeypatch.setattr(Strategy, "begin_session", recording_begin)
+    _run("finetune", tiny_suite, demo_cache, encoder, tmp_path / "run", action="keypose",
+         keypose_options={"keypose_toward_frames": "sessions"})
+    assert seen == [(0, False), (1, True)]
 
 
 @pytest.mark.slow

@@ -616,6 +616,37 @@ def test_one_demo_of_a_strike_on_the_line_is_seeded_in_the_toward_frame():
             assert torch.allclose(pos[:2], (offset)[0], atol=1e-5)
 
 
+def test_toward_frames_in_the_sessions_only_seed_the_strike_there_and_not_in_the_base():
+    """``toward_frames="sessions"``: the base session seeds one demo's run-up in the world's
+    axes, an incremental session (switched by ``set_session_frames``) in the toward frame; a
+    head set to ``True`` or ``False`` keeps its setting."""
+    from topic_rl.modules.keypose_head import set_session_frames
+
+    goal = torch.tensor([[0.5, -0.8]])
+    obs = _ball_and_goal(goal)
+    ball = obs["extra", "ball_pose"][:, :3]
+    line = torch.nn.functional.normalize(goal - ball[:, :2], dim=-1)
+    target = torch.cat([ball[:, :2] - 0.08 * line, ball[:, 2:], torch.tensor([[0.0, 1, 0, 0, 1]])], -1)[:, None]
+    part = TensorDict({"observation": obs, "action_chunk": target, "episode": torch.zeros(1, dtype=torch.long),
+                       "keyframe": torch.ones(1, dtype=torch.long)}, [1])
+    seeded = {}
+    for incremental in (False, True):
+        head = KeyPoseHead(width=32, prototypes=8, anchors=False, toward_frames="sessions")
+        assert head.toward_frames is False  # off until a session says otherwise
+        set_session_frames(head, incremental)
+        assert head.toward_frames is incremental
+        head._seed_templates([part])
+        seeded[incremental] = head.proto_pos[0].clone()
+    assert torch.allclose(seeded[True], torch.tensor([-0.08, 0.0, 0.0]), atol=1e-5)  # along ball -> goal
+    assert torch.allclose(seeded[False][:2], -0.08 * line[0], atol=1e-5)  # the world's axes
+    for fixed in (True, False):
+        head = KeyPoseHead(width=32, prototypes=8, toward_frames=fixed)
+        set_session_frames(head, not fixed)
+        assert head.toward_frames is fixed
+    with pytest.raises(ValueError, match="toward_frames must be one of"):
+        KeyPoseHead(width=32, prototypes=8, toward_frames="yes")
+
+
 def test_a_template_covers_a_new_key_pose_only_through_its_own_kind_of_frame():
     """One demo's grasp whose yaw, in the frame facing the other cube, happens to match a base
     template is not covered by it (the object shift breaks that match in training, and the

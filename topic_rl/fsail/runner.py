@@ -36,6 +36,7 @@ import torch
 from topic_rl.fsail.metrics import metrics_over_repeats
 from topic_rl.fsail.stream import FSAILStream
 from topic_rl.io import atomic_save, atomic_write_text, exclusive
+from topic_rl.modules.keypose_head import set_session_frames
 
 CHECKPOINT = "checkpoint.pt"
 log = logging.getLogger(__name__)
@@ -137,6 +138,7 @@ def run_fsail(strategy, stream: FSAILStream, evaluator, *, out_dir: str | Path, 
         if start and t == start and stream.memory is not None:
             _check_memory(stream, state, ckpt_path, start)
         tic = time.time()
+        set_session_frames(strategy.policy, incremental=t > 0)  # before the session seeds templates
         strategy.begin_session(session)
         base = Path(base_dir) if base_dir is not None and t == 0 else None
         # jobs started together train a shared base once: the others wait, then load it

@@ -95,6 +95,7 @@ QPOS = ("agent", "qpos")
 MASKED_LOGP = -1e8  # a joint log-probability below this is a choice masked out (by a -1e9 logit)
 TEMPLATES = ("all", "seeded")
 ANCHORS = ("held", "holding")  # besides True (any object) and False (the tcp only)
+TOWARD = (False, True, "sessions")  # toward frames: never, always, in the incremental sessions only
 
 
 def template_rows(name: str, templates: torch.Tensor, horizon: int) -> torch.Tensor | None:
@@ -303,18 +304,24 @@ class KeyPoseHead(ChunkHead):
             strike runs from the ball toward the goal, whatever the world's axes). Its key is
             parameter-free (``i``'s key plus ``j``'s, half-turned), so a policy trained
             without these frames loads and can learn to choose them in a later session.
+            ``"sessions"``: only there, the base session without them
+            (:func:`set_session_frames` switches them; ``toward_frames`` then says whether
+            they are on now).
     """
 
     def __init__(self, width: int, horizon: int = 1, max_entry_dim: int = 32, prototypes: int = 64,
                  hidden: int = 256, anchors: bool | str = "held",
                  min_move: tuple[float, float] | None = (0.005, 0.05), templates: str = "seeded",
-                 held_frames: bool = False, toward_frames: bool = False):
+                 held_frames: bool = False, toward_frames: bool | str = False):
         super().__init__(width, horizon, KEYPOSE_DIM)
+        if toward_frames not in TOWARD or not isinstance(toward_frames, (bool, str)):
+            raise ValueError(f"toward_frames must be one of {TOWARD}, got {toward_frames!r}")
         if not (isinstance(anchors, bool) or anchors in ANCHORS):
             raise ValueError(f"anchors must be one of (True, False, {', '.join(map(repr, ANCHORS))}), got {anchors!r}")
         if templates not in TEMPLATES:
             raise ValueError(f"templates must be one of {TEMPLATES}, got {templates!r}")
-        self.templates, self.held_frames, self.toward_frames = templates, held_frames, toward_frames
+        self.templates, self.held_frames = templates, held_frames
+        self.toward_setting, self.toward_frames = toward_frames, toward_frames is True
         self.max_entry_dim, self.prototypes, self.anchors = max_entry_dim, prototypes, anchors
         self.min_move = min_move
         k = horizon
@@ -760,6 +767,22 @@ class KeyPoseHead(ChunkHead):
     def forward(self, features: torch.Tensor, mask: torch.Tensor, observation: TensorDictBase,
                 names: torch.Tensor | None = None) -> torch.Tensor:
         return self.predict(self.distribution(features, mask, observation, names))
+
+
+def set_session_frames(policy: nn.Module, incremental: bool) -> None:
+    """Switch the toward frames of every :class:`KeyPoseHead` in ``policy`` whose setting is
+    ``"sessions"``: on in an incremental session (``incremental``), off in the base session.
+    Call it before the session seeds its templates. Heads set to ``True`` or ``False`` keep
+    theirs.
+
+    Example:
+        >>> head = KeyPoseHead(width=32, prototypes=8, toward_frames="sessions")
+        >>> set_session_frames(head, incremental=True); head.toward_frames
+        True
+    """
+    for module in policy.modules():
+        if isinstance(module, KeyPoseHead) and module.toward_setting == "sessions":
+            module.toward_frames = incremental
 
 
 def joint_logp(dist: dict) -> torch.Tensor:

@@ -65,7 +65,7 @@ def make_policy(
     keypose_min_move: tuple[float, float] | None = (0.005, 0.05),
     keypose_templates: str = "seeded",
     keypose_held_frames: bool = False,
-    keypose_toward_frames: bool = False,
+    keypose_toward_frames: bool | str = False,
     prompt_key=None,
 ) -> TensorDictSequential:
     """Build the policy. ``prompt_key`` names an entry holding prompt tokens ``[*B, n, C]``
@@ -132,7 +132,7 @@ def make_policy(
 def _head_module(action: str, head: str, width: int, horizon: int, action_dim: int,
                  diffusion_steps: int, diffusion_sample_steps: int, max_entry_dim: int,
                  prototypes: int, anchors: bool | str, min_move: tuple[float, float] | None,
-                 templates: str, held_frames: bool = False, toward_frames: bool = False) -> TensorDictModule:
+                 templates: str, held_frames: bool = False, toward_frames: bool | str = False) -> TensorDictModule:
     features = [("features", "x"), ("features", "mask")]
     if action == "keypose":
         return TensorDictModule(KeyPoseHead(width, horizon, max_entry_dim, prototypes, anchors=anchors,

@@ -25,6 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from utils import (  # noqa: E402
+    base_session_policy,
     bc_config,
     config_hash,
     make_cfg_policy,
@@ -75,10 +76,7 @@ def run(cfg: DictConfig) -> float:
     signature = strategy.base_signature()
     if signature is not None:  # a method-specific base session gets its own folder
         extra.append(signature)
-    base_policy = cfg.policy  # toward frames in the sessions only: the base trains as without them, and is shared
-    if cfg.policy.get("keypose_toward_frames") == "sessions":
-        base_policy = OmegaConf.merge(cfg.policy, {"keypose_toward_frames": False})
-    base_key = config_hash(suite_text, cfg.seed, base_policy, cfg.train, *extra)
+    base_key = config_hash(suite_text, cfg.seed, base_session_policy(cfg.policy), cfg.train, *extra)
     base_dir = Path(cfg.out_root) / "base" / f"seed{cfg.seed}-{base_key}"
     write_base_fingerprint(base_dir, cfg, suite)
     # settings that change no result, and wordings at its default (runs from before it resume)

@@ -212,6 +212,23 @@ def make_base_policy(cfg, suite, partition, encoder):
     return policy
 
 
+def base_session_policy(policy_cfg):
+    """``policy_cfg`` as the base session trains it, for the shared base's folder name: toward
+    frames in the incremental sessions only (``keypose_toward_frames=sessions``) train the
+    base session as without them, so such runs share that base.
+
+    Example:
+        >>> from omegaconf import OmegaConf
+        >>> base_session_policy(OmegaConf.create({"keypose_toward_frames": "sessions"}))
+        {'keypose_toward_frames': False}
+    """
+    from omegaconf import OmegaConf
+
+    if policy_cfg.get("keypose_toward_frames") == "sessions":
+        return OmegaConf.merge(policy_cfg, {"keypose_toward_frames": False})
+    return policy_cfg
+
+
 def base_fingerprint(cfg, suite) -> dict:
     """What a base-recipe checkpoint must have been written under to be resumed or read
     (beside the BC settings, which the trainer checks itself)."""

@@ -135,3 +135,15 @@ def test_a_policy_saved_before_the_removed_options_loads_as_it_acted(tiny_suite)
     with pytest.raises(ValueError, match="policy.head_pool='attention'.*removed"):  # a tool's --override
         saved_policy_config(None, ["policy.head_pool=attention"])
     assert "keypose_samples" not in recipe_config("fsail", ["policy.keypose_samples=arrivals"]).policy
+
+
+def test_toward_frames_in_the_sessions_only_share_the_base_without_them():
+    from omegaconf import OmegaConf
+    from utils import base_session_policy, recipe_config
+
+    policy = recipe_config("fsail").policy
+    sessions = OmegaConf.merge(policy, {"keypose_toward_frames": "sessions"})
+    always = OmegaConf.merge(policy, {"keypose_toward_frames": True})
+    assert config_hash(base_session_policy(sessions)) == config_hash(base_session_policy(policy))
+    assert config_hash(base_session_policy(always)) != config_hash(base_session_policy(policy))
+    assert sessions.keypose_toward_frames == "sessions"  # the run's own config keeps its setting

@@ -48,6 +48,7 @@ def main(argv=None) -> int:
 
     from topic_rl.envs import load_suite
     from topic_rl.fsail.evaluator import EvalConfig, Evaluator
+    from topic_rl.modules.keypose_head import set_session_frames
     from topic_rl.modules.text import FrozenTextEncoder
     from topic_rl.poses import quat_to_matrix
 
@@ -58,6 +59,7 @@ def main(argv=None) -> int:
     cfg = saved_policy_config(saved, args.override)
     policy = make_cfg_policy(cfg, suite, FrozenTextEncoder())
     policy.load_state_dict(saved["policy"])
+    set_session_frames(policy, incremental=task.split == "incremental")  # as the task's own session ran it
     evaluator = Evaluator(suite, EvalConfig(episodes=args.episodes, repeats=1, num_workers=1, backend="serial",
                                             steps_per_chunk=1, temporal_ensemble=False, action="keypose",
                                             progress=False))
